@@ -1,0 +1,19 @@
+"""jaxfusion: differentiable state estimation in JAX for flexible industrial robots.
+
+Public face (DESIGN.md §7)::
+
+    import jaxfusion as jf
+    model = jf.NonlinearGaussianSSM(f, h, Q, R, m0, P0, G=None)
+    fr = jf.ekf(model, ys, us)
+    sr = jf.eks(model, ys, us)
+
+The package never changes global JAX settings on import; enable float64 yourself with
+``jax.config.update("jax_enable_x64", True)`` when you want it (the CLI does).
+"""
+
+from . import robot as robot
+from .ssm import FilterResult as FilterResult
+from .ssm import NonlinearGaussianSSM as NonlinearGaussianSSM
+from .ssm import SmootherResult as SmootherResult
+
+__version__ = "0.1.0"
