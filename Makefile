@@ -11,7 +11,6 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'
-	-$(PY) -m pip install -q pykalman particles dynamax
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -25,8 +24,18 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check jaxfusion tests benchmarks
 
-bench: $(STAMP)
+# Peers for the benchmarks.  dynamax pins an older jax, so it lives in its own venv and the
+# benchmarks call it in a subprocess; `particles` is pure Python and needs no extra deps.
+REF_VENV := .venv-ref
+$(REF_VENV)/.installed:
+	test -x $(REF_VENV)/bin/python || $(PYTHON) -m venv $(REF_VENV)
+	$(REF_VENV)/bin/python -m pip install -q --upgrade pip
+	$(REF_VENV)/bin/python -m pip install -q dynamax
+	touch $@
+
+bench: $(STAMP) $(REF_VENV)/.installed
+	$(PY) -m pip install -q --no-deps particles
 	for f in benchmarks/*.py; do $(PY) $$f || exit 1; done
 
 clean:
-	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache
+	rm -rf $(VENV) $(REF_VENV) $(DEMO_OUT) .pytest_cache

@@ -1,0 +1,5 @@
+"""Tests run in float64 (the library itself never flips this switch on import)."""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
