@@ -8,9 +8,9 @@ arrays: inside ``jit``/``grad`` the inputs are tracers and only shapes are check
 
 from __future__ import annotations
 
-import numpy as np
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def is_concrete(x) -> bool:

@@ -1,0 +1,46 @@
+r"""The accelerometer model (DESIGN.md §3).
+
+The sensor sits on link 2 at ``rho_b = Y_acc(q_a)`` (see
+:func:`jaxfusion.robot.kinematics.sensor_point`).  It measures the *proper* acceleration of
+that point, expressed in sensor axes, plus a bias:
+
+.. math::
+
+    \ddot\rho_b = J_{acc}(q_a)\ddot q_a + \big(\tfrac{d}{dt}J_{acc}(q_a)\big)\dot q_a, \qquad
+    y_{acc} = R_{b/s}(q_a)\,(\ddot\rho_b + G_b) + b_{acc}, \quad G_b = (0, g).
+
+Sensor x runs along link 2 (joint 2 → tool), sensor z along the normal (x turned +90° toward
++z), both turned by ``acc_angle``; ``R_{b/s}`` rotates base components into sensor axes, i.e.
+it is the transpose of the rotation by ``q_1 + q_2 + acc_angle``.  At rest the reading has
+norm ``g`` and points "up" in sensor axes (at ``q_a = 0``, ``acc_angle = 0``: ``(0, g)``).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .._types import Array, Float
+from .kinematics import _rot, point_acceleration, sensor_point
+from .params import TwoLinkFlexible
+
+
+def sensor_rotation(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[Array, "2 2"]:
+    """``R_{b/s}(q_a)``: maps base-frame components to sensor-axis components."""
+    return _rot(qa[0] + qa[1] + robot.acc_angle).T
+
+
+def accelerometer(
+    robot: TwoLinkFlexible,
+    qa: Float[Array, "2"],
+    qda: Float[Array, "2"],
+    qdda: Float[Array, "2"],
+) -> Float[Array, "2"]:
+    """Noise-free accelerometer reading ``y_acc`` ``(2,)`` [m/s^2] in sensor axes (with bias).
+
+    Args:
+        robot: parameters (mount ``acc_pos``, ``acc_angle``, ``acc_bias``, gravity ``g``).
+        qa, qda, qdda: arm angles, velocities and accelerations, each ``(2,)``.
+    """
+    rhodd = point_acceleration(sensor_point, robot, qa, qda, qdda)
+    g_b = jnp.stack([jnp.zeros_like(robot.g), robot.g])
+    return sensor_rotation(robot, qa) @ (rhodd + g_b) + robot.acc_bias

@@ -1,0 +1,157 @@
+r"""Rigid-arm dynamics, gearbox elasticity, friction and the flexible-joint state derivative.
+
+The full flexible model (DESIGN.md §2), all in arm-side coordinates:
+
+.. math::
+
+    M_a(q_a)\ddot q_a + C(q_a,\dot q_a) + G(q_a) + T(q_a - q_m^a) + D(\dot q_a - \dot q_m^a) = 0
+
+    M_m \ddot q_m^a + F(\dot q_m^a) - T(q_a - q_m^a) - D(\dot q_a - \dot q_m^a) = \tau_m^a
+
+with ``T(d) = k d + k3 d^3``, ``D(w) = d w``, ``F(w) = fv w + fc tanh(w / fc_eps)`` and
+``M_m = diag(eta^2 Jm)``.  ``M_a``, ``C`` and ``G`` are the closed forms of the planar
+two-link arm; ``tests/test_robot.py`` checks them against a Lagrangian built by autodiff and
+against an energy balance.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .._types import Array, Float
+from .params import TwoLinkFlexible
+
+
+def mass_matrix(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[Array, "2 2"]:
+    r"""Rigid-arm mass matrix ``M_a(q_a)`` ``(2, 2)``, symmetric positive definite.
+
+    .. math::
+        M_{11} = I_1 + I_2 + m_1 l_{c1}^2 + m_2 (l_1^2 + l_{c2}^2 + 2 l_1 l_{c2} \cos q_2),\;
+        M_{12} = I_2 + m_2 (l_{c2}^2 + l_1 l_{c2} \cos q_2),\;
+        M_{22} = I_2 + m_2 l_{c2}^2.
+    """
+    m1, m2 = robot.m[0], robot.m[1]
+    l1 = robot.l[0]
+    c1, c2 = robot.lc[0], robot.lc[1]
+    I1, I2 = robot.Ic[0], robot.Ic[1]
+    cq2 = jnp.cos(qa[1])
+    m22 = I2 + m2 * c2**2
+    m12 = m22 + m2 * l1 * c2 * cq2
+    m11 = I1 + m1 * c1**2 + m2 * l1**2 + m22 + 2 * m2 * l1 * c2 * cq2
+    return jnp.array([[m11, m12], [m12, m22]])
+
+
+def coriolis(robot: TwoLinkFlexible, qa: Float[Array, "2"], qda: Float[Array, "2"]):
+    r"""Coriolis and centrifugal torques ``C(q_a, qd_a)`` as a vector ``(2,)``.
+
+    With :math:`h = m_2 l_1 l_{c2} \sin q_2`:
+    :math:`C = (-h (2\dot q_1 \dot q_2 + \dot q_2^2),\; h \dot q_1^2)`.
+    """
+    h = robot.m[1] * robot.l[0] * robot.lc[1] * jnp.sin(qa[1])
+    return jnp.stack([-h * (2 * qda[0] * qda[1] + qda[1] ** 2), h * qda[0] ** 2])
+
+
+def gravity(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[Array, "2"]:
+    r"""Gravity torques ``G(q_a)`` ``(2,)`` (gravity along -z):
+
+    :math:`G_1 = (m_1 l_{c1} + m_2 l_1) g \cos q_1 + m_2 l_{c2} g \cos(q_1+q_2)`,
+    :math:`G_2 = m_2 l_{c2} g \cos(q_1+q_2)`.
+    """
+    g = robot.g
+    c12 = jnp.cos(qa[0] + qa[1])
+    g2 = robot.m[1] * robot.lc[1] * g * c12
+    g1 = (robot.m[0] * robot.lc[0] + robot.m[1] * robot.l[0]) * g * jnp.cos(qa[0]) + g2
+    return jnp.stack([g1, g2])
+
+
+def spring(robot: TwoLinkFlexible, delta: Float[Array, "2"]) -> Float[Array, "2"]:
+    """Gearbox spring torque ``T(delta) = k delta + k3 delta^3``, ``delta = q_a - q_m^a``."""
+    return robot.k * delta + robot.k3 * delta**3
+
+
+def spring_inverse(robot: TwoLinkFlexible, torque: Float[Array, "2"], iters: int = 6):
+    """Deflection ``delta`` with ``T(delta) = torque`` (Newton from the linear guess).
+
+    ``T`` is strictly increasing, so the solution is unique; six Newton steps reach machine
+    precision for deflections well beyond the gearbox's working range.
+    """
+    delta = torque / robot.k
+    for _ in range(iters):
+        r = spring(robot, delta) - torque
+        delta = delta - r / (robot.k + 3 * robot.k3 * delta**2)
+    return delta
+
+
+def damping(robot: TwoLinkFlexible, ddelta: Float[Array, "2"]) -> Float[Array, "2"]:
+    """Gearbox damping torque ``D(ddelta) = d * ddelta``, ``ddelta = qd_a - qd_m^a``."""
+    return robot.d * ddelta
+
+
+def friction(robot: TwoLinkFlexible, qdm: Float[Array, "2"]) -> Float[Array, "2"]:
+    """Motor friction ``F(w) = fv w + fc tanh(w / fc_eps)`` (viscous + smooth Coulomb)."""
+    return robot.fv * qdm + robot.fc * jnp.tanh(qdm / robot.fc_eps)
+
+
+def motor_mass_matrix(robot: TwoLinkFlexible) -> Float[Array, "2 2"]:
+    """``M_m = diag(eta^2 Jm)`` ``(2, 2)``."""
+    return jnp.diag(robot.motor_inertia)
+
+
+def arm_acceleration(robot: TwoLinkFlexible, qa, qm, qda, qdm) -> Float[Array, "2"]:
+    """``qdd_a`` from the arm equation: ``M_a^{-1} (-C - G - T(q_a - q_m) - D(qd_a - qd_m))``."""
+    rhs = -(
+        coriolis(robot, qa, qda)
+        + gravity(robot, qa)
+        + spring(robot, qa - qm)
+        + damping(robot, qda - qdm)
+    )
+    return _solve2(mass_matrix(robot, qa), rhs)
+
+
+def motor_acceleration(robot: TwoLinkFlexible, qa, qm, qda, qdm, tau) -> Float[Array, "2"]:
+    """``qdd_m^a = M_m^{-1} (tau + T(q_a - q_m) + D(qd_a - qd_m) - F(qd_m))``."""
+    rhs = tau + spring(robot, qa - qm) + damping(robot, qda - qdm) - friction(robot, qdm)
+    return rhs / robot.motor_inertia
+
+
+def state_derivative(
+    robot: TwoLinkFlexible, x: Float[Array, "8"], tau: Float[Array, "2"]
+) -> Float[Array, "8"]:
+    """Continuous-time ``xdot`` of the flexible model, ``x = (q_a, q_m^a, qd_a, qd_m^a)``.
+
+    Args:
+        robot: parameters.
+        x: state ``(8,)``.
+        tau: arm-side motor torque ``tau_m^a`` ``(2,)``.
+    """
+    qa, qm, qda, qdm = x[0:2], x[2:4], x[4:6], x[6:8]
+    qdda = arm_acceleration(robot, qa, qm, qda, qdm)
+    qddm = motor_acceleration(robot, qa, qm, qda, qdm, tau)
+    return jnp.concatenate([qda, qdm, qdda, qddm])
+
+
+def rigid_inverse_dynamics(robot: TwoLinkFlexible, qa, qda, qdda) -> Float[Array, "2"]:
+    """Arm-side torque the *arm* needs: ``M_a qdd + C + G`` (the gearbox must transmit it)."""
+    return mass_matrix(robot, qa) @ qdda + coriolis(robot, qa, qda) + gravity(robot, qa)
+
+
+def kinetic_energy(robot: TwoLinkFlexible, x: Float[Array, "8"]) -> Float[Array, ""]:
+    """``0.5 qd_a^T M_a qd_a + 0.5 qd_m^T M_m qd_m``."""
+    qa, qda, qdm = x[0:2], x[4:6], x[6:8]
+    return 0.5 * qda @ mass_matrix(robot, qa) @ qda + 0.5 * jnp.sum(robot.motor_inertia * qdm**2)
+
+
+def potential_energy(robot: TwoLinkFlexible, x: Float[Array, "8"]) -> Float[Array, ""]:
+    """Gravity potential of both links plus spring energy ``k d^2/2 + k3 d^4/4``."""
+    qa, qm = x[0:2], x[2:4]
+    z1 = robot.lc[0] * jnp.sin(qa[0])
+    z2 = robot.l[0] * jnp.sin(qa[0]) + robot.lc[1] * jnp.sin(qa[0] + qa[1])
+    delta = qa - qm
+    spring_e = jnp.sum(0.5 * robot.k * delta**2 + 0.25 * robot.k3 * delta**4)
+    return robot.g * (robot.m[0] * z1 + robot.m[1] * z2) + spring_e
+
+
+def _solve2(M: Float[Array, "2 2"], b: Float[Array, "2"]) -> Float[Array, "2"]:
+    """Solve a 2x2 SPD system in closed form (Cramer's rule; one fused XLA kernel)."""
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    return jnp.stack([M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]]) / det
