@@ -36,7 +36,7 @@ def as_array(name: str, x, ndim: int | None = None, shape: tuple | None = None):
         want = _fmt(shape) if shape is not None else f"{ndim} dimensions"
         raise ValueError(f"{name} must have shape {want}, got {tuple(a.shape)}")
     if shape is not None:
-        for got, want in zip(a.shape, shape):
+        for got, want in zip(a.shape, shape, strict=True):
             if want is not None and got != want:
                 raise ValueError(f"{name} must have shape {_fmt(shape)}, got {tuple(a.shape)}")
     return a

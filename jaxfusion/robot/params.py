@@ -87,4 +87,5 @@ class TwoLinkFlexible(eqx.Module):
         """Copy with some fields replaced (values converted to arrays)."""
         import dataclasses
 
-        return dataclasses.replace(self, **{k: jnp.asarray(v, dtype=float) for k, v in changes.items()})
+        new = {k: jnp.asarray(v, dtype=float) for k, v in changes.items()}
+        return dataclasses.replace(self, **new)
