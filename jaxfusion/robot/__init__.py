@@ -5,6 +5,9 @@
 """
 
 from .accelerometer import accelerometer as accelerometer
+from .accelerometer import (
+    arm_acceleration_from_accelerometer as arm_acceleration_from_accelerometer,
+)
 from .accelerometer import sensor_rotation as sensor_rotation
 from .dynamics import arm_acceleration as arm_acceleration
 from .dynamics import coriolis as coriolis
@@ -13,6 +16,7 @@ from .dynamics import friction as friction
 from .dynamics import gravity as gravity
 from .dynamics import kinetic_energy as kinetic_energy
 from .dynamics import mass_matrix as mass_matrix
+from .dynamics import mass_matrix_inverse as mass_matrix_inverse
 from .dynamics import motor_acceleration as motor_acceleration
 from .dynamics import motor_mass_matrix as motor_mass_matrix
 from .dynamics import potential_energy as potential_energy
@@ -20,6 +24,7 @@ from .dynamics import rigid_inverse_dynamics as rigid_inverse_dynamics
 from .dynamics import spring as spring
 from .dynamics import spring_inverse as spring_inverse
 from .dynamics import state_derivative as state_derivative
+from .dynamics import static_state as static_state
 from .kinematics import elbow as elbow
 from .kinematics import inverse_kinematics as inverse_kinematics
 from .kinematics import sensor_jacobian as sensor_jacobian

@@ -44,3 +44,26 @@ def accelerometer(
     rhodd = point_acceleration(sensor_point, robot, qa, qda, qdda)
     g_b = jnp.stack([jnp.zeros_like(robot.g), robot.g])
     return sensor_rotation(robot, qa) @ (rhodd + g_b) + robot.acc_bias
+
+
+def arm_acceleration_from_accelerometer(
+    robot: TwoLinkFlexible,
+    qa: Float[Array, "2"],
+    qda: Float[Array, "2"],
+    y_acc: Float[Array, "2"],
+) -> Float[Array, "2"]:
+    r"""Solve the accelerometer model for the arm acceleration (model 3's input ``qdd_a^IN``).
+
+    .. math::
+        \ddot q_a = J_{acc}(q_a)^{-1}\big(R_{b/s}(q_a)^T (y_{acc} - b_{acc}) - G_b
+                    - (\tfrac{d}{dt} J_{acc}) \dot q_a\big)
+
+    given the (estimated) ``qa, qda``.  ``J_acc`` is 2×2 and invertible away from the
+    singular configurations where the sensor point lies on the line through joint 1.
+    """
+    from .kinematics import point_jacobian_dot_times_qd, sensor_jacobian
+
+    g_b = jnp.stack([jnp.zeros_like(robot.g), robot.g])
+    rhs = sensor_rotation(robot, qa).T @ (y_acc - robot.acc_bias) - g_b
+    rhs = rhs - point_jacobian_dot_times_qd(sensor_point, robot, qa, qda)
+    return jnp.linalg.solve(sensor_jacobian(robot, qa), rhs)

@@ -155,3 +155,21 @@ def _solve2(M: Float[Array, "2 2"], b: Float[Array, "2"]) -> Float[Array, "2"]:
     """Solve a 2x2 SPD system in closed form (Cramer's rule; one fused XLA kernel)."""
     det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
     return jnp.stack([M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]]) / det
+
+
+def static_state(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[Array, "8"]:
+    """Static equilibrium state ``(q_a, q_m^a, 0, 0)`` at arm angles ``qa``.
+
+    The motor angle is set so that the spring holds the arm against gravity:
+    ``T(q_a - q_m) = -G(q_a)``, i.e. ``q_m = q_a + T^{-1}(G(q_a))``.
+    """
+    qa = jnp.asarray(qa)
+    qm = qa + spring_inverse(robot, gravity(robot, qa))
+    return jnp.concatenate([qa, qm, jnp.zeros(4, dtype=qa.dtype)])
+
+
+def mass_matrix_inverse(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[Array, "2 2"]:
+    """``M_a(q_a)^{-1}`` in closed form (adjugate over determinant of the 2×2 SPD matrix)."""
+    M = mass_matrix(robot, qa)
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    return jnp.array([[M[1, 1], -M[0, 1]], [-M[1, 0], M[0, 0]]]) / det

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from .._checks import check_positive
 from .._types import Array, Float, PRNGKeyArray
 from ..robot.accelerometer import accelerometer
-from ..robot.dynamics import arm_acceleration, gravity, spring_inverse, state_derivative
+from ..robot.dynamics import arm_acceleration, state_derivative, static_state
 from ..robot.kinematics import tcp
 from ..ssm import rk4
 from .controller import PIDGains, default_gains, feedforward, pid_init, pid_step
@@ -41,6 +41,7 @@ class SimLog(eqx.Module):
         tcp: ``(N, 2)`` true TCP [m].
         tcp_ref: ``(N, 2)`` TCP reference [m].
         qa_ref: ``(N, 2)`` arm reference.
+        jerk_ref: ``(N, 2)`` arm reference jerk (model 2's input).
         eval_mask: ``(N,)`` evaluation part of the path.
         Ts: sample time [s].
     """
@@ -53,15 +54,12 @@ class SimLog(eqx.Module):
     tcp: Float[Array, "N 2"]
     tcp_ref: Float[Array, "N 2"]
     qa_ref: Float[Array, "N 2"]
+    jerk_ref: Float[Array, "N 2"]
     eval_mask: Array
     Ts: float = eqx.field(static=True)
 
 
-def initial_state(robot, qa0: Float[Array, "2"]) -> Float[Array, "8"]:
-    """Static equilibrium at ``qa0``: the motor angle holds the arm against gravity."""
-    delta = spring_inverse(robot, gravity(robot, qa0))
-    qm0 = qa0 + delta
-    return jnp.concatenate([qa0, qm0, jnp.zeros(4, dtype=qa0.dtype)])
+initial_state = static_state  # the true robot starts at rest at the first reference point
 
 
 def simulate(
@@ -125,6 +123,7 @@ def simulate(
         tcp=p,
         tcp_ref=traj.tcp,
         qa_ref=traj.qa,
+        jerk_ref=traj.qddda,
         eval_mask=traj.eval_mask,
         Ts=Ts,
     )

@@ -1,0 +1,73 @@
+"""The ``jaxfusion`` command line.
+
+    jaxfusion simulate --scenario SIM2 --out DIR
+    jaxfusion demo --out DIR
+
+Errors in the input (a bad scenario name, a malformed data file, ...) print one line
+``jaxfusion: error: ...`` and exit with status 2.  The CLI runs JAX in float64.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+
+def _x64():
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+
+
+def cmd_simulate(args) -> int:
+    from .studies.simulation import format_summary, run_simulation
+
+    _, summary, files = run_simulation(args.scenario, seed=args.seed, out=args.out)
+    print(format_summary(summary))
+    for f in files:
+        print(f"  wrote {f}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    """Everything the README promises, at a modest size, into ``args.out``."""
+    from .studies.report import run_demo
+
+    t0 = time.time()
+    report = run_demo(args.out, size=args.size)
+    print(f"demo finished in {time.time() - t0:.0f} s; report: {report}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="jaxfusion", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="simulate a scenario and write its log and figure")
+    s.add_argument("--scenario", default="SIM1", help="SIM1, SIM2 or SIM3")
+    s.add_argument("--out", default="out/simulate", help="output folder")
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(fn=cmd_simulate)
+
+    d = sub.add_parser("demo", help="run the seed's studies at a modest size, write a report")
+    d.add_argument("--out", default="demo_out")
+    d.add_argument("--size", choices=("tiny", "small", "full"), default="small")
+    d.set_defaults(fn=cmd_demo)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _x64()
+    try:
+        return int(args.fn(args) or 0)
+    except ValueError as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        print(f"jaxfusion: error: {msg}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,80 @@
+"""Pieces shared by the four estimation models: bias states, discretisation, defaults.
+
+Bias states (random walks) sit *after* a model's own states, in this order when present:
+``b_qm`` (2, motor-angle measurement bias, arm side [rad]) and ``b_acc`` (2, accelerometer
+bias [m/s^2], or for the linear model 4 an arm-acceleration input bias [rad/s^2]).  Their
+process noise is appended after the model's own noise components, with an identity noise map.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .._checks import check_positive
+from ..ssm import euler, rk4
+
+N_BIAS = 4
+
+# Random-walk std per sample of the bias states, and their prior std.
+BIAS_WALK_STD = (1e-8, 1e-8, 1e-5, 1e-5)
+BIAS_PRIOR_STD = (5e-4, 5e-4, 0.3, 0.3)
+
+# Default measurement noise, matching the simulator's defaults (jaxfusion.sim.SensorNoise).
+QM_STD = 2e-6
+ACC_STD = 0.05
+
+
+def check_common(Ts, method: str, methods: tuple[str, ...], substeps: int) -> None:
+    """Validate the arguments every builder takes."""
+    check_positive("Ts", Ts)
+    if method not in methods:
+        raise ValueError(f"method must be one of {methods}, got {method!r}")
+    if int(substeps) < 1:
+        raise ValueError(f"substeps must be >= 1, got {substeps}")
+
+
+def discretise(method: str, fc, x, u, Ts, substeps: int):
+    """One sample of ``xdot = fc(x, u)`` with Euler forward or RK4 (zero-order-hold ``u``)."""
+    if method == "euler":
+        return euler(fc, x, u, Ts, substeps)
+    return rk4(fc, x, u, Ts, substeps)
+
+
+def split_bias(x, n_core: int, bias: bool):
+    """``(b_qm, b_acc)`` from the state (zeros when the model has no bias states)."""
+    if not bias:
+        z = jnp.zeros(2, dtype=x.dtype)
+        return z, z
+    return x[n_core : n_core + 2], x[n_core + 2 : n_core + 4]
+
+
+def with_bias_transition(x_core_next, x, n_core: int, bias: bool):
+    """Append the (random-walk) bias states, unchanged by the deterministic part."""
+    if not bias:
+        return x_core_next
+    return jnp.concatenate([x_core_next, x[n_core:]])
+
+
+def augment_noise(G_core, Q_core, m0_core, P0_core, bias: bool):
+    """Block-append bias states to ``G``, ``Q``, ``m0`` and ``P0`` (identity noise map)."""
+    if not bias:
+        return G_core, Q_core, m0_core, P0_core
+    nx, nv = G_core.shape
+    dt = G_core.dtype
+    G = jnp.zeros((nx + N_BIAS, nv + N_BIAS), dtype=dt)
+    G = G.at[:nx, :nv].set(G_core).at[nx:, nv:].set(jnp.eye(N_BIAS, dtype=dt))
+    Q = _blockdiag(Q_core, jnp.diag(jnp.asarray(BIAS_WALK_STD, dtype=dt) ** 2))
+    P0 = _blockdiag(P0_core, jnp.diag(jnp.asarray(BIAS_PRIOR_STD, dtype=dt) ** 2))
+    m0 = jnp.concatenate([m0_core, jnp.zeros(N_BIAS, dtype=dt)])
+    return G, Q, m0, P0
+
+
+def _blockdiag(A, B):
+    n, m = A.shape[0], B.shape[0]
+    out = jnp.zeros((n + m, n + m), dtype=A.dtype)
+    return out.at[:n, :n].set(A).at[n:, n:].set(B)
+
+
+def diag_sq(*std, dtype=None):
+    """``diag(std^2)``."""
+    return jnp.diag(jnp.asarray(std, dtype=dtype) ** 2)

@@ -1,0 +1,77 @@
+r"""Stability and accuracy of the transition discretisations (Euler, RK4, exact ZOH).
+
+Euler forward maps a continuous eigenvalue ``lambda`` to ``1 + Ts lambda``; for a lightly
+damped mode ``lambda = -zeta w ± i w sqrt(1-zeta^2)`` it is stable only while ``w Ts < 2 zeta``
+— stiff gearboxes with little damping make it *unstable* at a sample time where the physics
+is stable.  :func:`stability_margin` measures this on the linearisation of the flexible model
+at a set of operating points: the largest modulus of the discrete eigenvalues that belong to
+continuous-time *stable* modes (the open-loop gravity instability is physics, not
+discretisation, and is excluded).  :func:`stability_limit` bisects for the largest stable
+``Ts``; :func:`one_step_error` compares a step with a fine RK4 reference.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..robot.dynamics import state_derivative
+from ..robot.params import TwoLinkFlexible
+from ..ssm import euler, rk4
+
+DEFAULT_POINTS = ((1.2, -1.5, 0.0), (0.9, -1.9, 0.3), (1.5, -1.2, -0.3), (0.3, -0.5, 0.1))
+
+
+def _linearisation(robot, point):
+    qa = jnp.asarray(point[:2], dtype=float)
+    w = float(point[2])
+    from ..robot.dynamics import static_state
+
+    x = static_state(robot, qa).at[4:8].set(w)
+    return np.asarray(jax.jacfwd(lambda z: state_derivative(robot, z, jnp.zeros(2)))(x))
+
+
+def stability_margin(robot: TwoLinkFlexible, Ts: float, method: str = "euler", points=None):
+    """Largest ``|mu|`` over discrete eigenvalues ``mu`` of continuous-stable modes (< 1: stable).
+
+    ``method``: ``"euler"`` (``mu = 1 + Ts lambda``), ``"rk4"`` (the RK4 stability polynomial)
+    or ``"zoh"`` (``mu = exp(Ts lambda)``, always < 1).  ``points``: operating points
+    ``(q_a1, q_a2, speed)``; the speed sets the friction's linearisation.
+    """
+    points = DEFAULT_POINTS if points is None else points
+    worst = 0.0
+    for p in points:
+        lam = np.linalg.eigvals(_linearisation(robot, p))
+        lam = lam[lam.real < -1e-9]
+        z = Ts * lam
+        if method == "euler":
+            mu = 1 + z
+        elif method == "rk4":
+            mu = 1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24
+        elif method == "zoh":
+            mu = np.exp(z)
+        else:
+            raise ValueError(f"method must be 'euler', 'rk4' or 'zoh', got {method!r}")
+        worst = max(worst, float(np.abs(mu).max()))
+    return worst
+
+
+def stability_limit(robot: TwoLinkFlexible, method: str = "euler", points=None, hi=0.05):
+    """Largest sample time [s] at which :func:`stability_margin` stays below 1 (bisection)."""
+    lo = 0.0
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        if stability_margin(robot, mid, method, points) < 1.0:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def one_step_error(robot: TwoLinkFlexible, Ts: float, method: str, x, tau) -> float:
+    """Max abs error of one ``method`` step from ``x`` against RK4 with 64 sub-steps."""
+    fc = lambda z, u: state_derivative(robot, z, u)
+    ref = rk4(fc, x, tau, Ts, 64)
+    step = euler(fc, x, tau, Ts) if method == "euler" else rk4(fc, x, tau, Ts)
+    return float(jnp.max(jnp.abs(step - ref)))

@@ -1,0 +1,116 @@
+r"""Estimation model 1: the nonlinear flexible-joint model (DESIGN.md §4.1).
+
+State ``x = (q_a, q_m^a, qd_a, qd_m^a)`` (8) [+ ``b_qm, b_acc`` (4)], input ``u = tau_m^a``
+(2), measurement ``y = (q_m^a + b_qm, y_acc + b_acc)`` (4) with ``qdd_a`` from the arm
+equation.  Transition: the continuous physics of :func:`jaxfusion.robot.state_derivative`
+discretised with Euler forward (as in the seed) or RK4,
+
+.. math:: x_{k+1} = f(x_k, u_k) + G(x_k) v_k, \qquad v = (w_a, w_m) \sim N(0, Q),
+
+where ``w_a`` and ``w_m`` are torque disturbances on the arm and motor sides [N m], so
+``G(x) = [0; T_s M_a(q_a)^{-1}, 0; 0, T_s M_m^{-1}]`` (state dependent, as the seed's
+``g(x_k)``).
+
+Discretisation (measured by :mod:`jaxfusion.models.discretisation`; asserted in
+``tests/test_models.py``): at ``Ts = 0.5 ms`` Euler forward is stable for the default robot —
+its stability limit is ``Ts ≈ 1.19 ms`` — but a 4× stiffer gearbox with half the damping moves
+the limit to ``≈ 0.19 ms`` and Euler *diverges* at 0.5 ms although the physics is stable.
+RK4 is stable up to ``≈ 10 ms`` and far more accurate: one step from a moving state differs
+from a fine reference by ``1.6e-5`` (Euler) vs ``4.7e-10`` (RK4) in the largest state
+component.  Euler stays the default because it is the seed's choice and the cheapest.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from .._checks import as_array
+from ..robot.accelerometer import accelerometer
+from ..robot.dynamics import (
+    arm_acceleration,
+    mass_matrix_inverse,
+    state_derivative,
+    static_state,
+)
+from ..robot.params import TwoLinkFlexible
+from ..ssm import NonlinearGaussianSSM
+from . import _common as C
+
+N_CORE = 8
+
+
+class NonlinearModel(eqx.Module):
+    """Callables of model 1; ``robot`` is a pytree leaf (differentiable)."""
+
+    robot: TwoLinkFlexible
+    Ts: float = eqx.field(static=True)
+    method: str = eqx.field(static=True, default="euler")
+    substeps: int = eqx.field(static=True, default=1)
+    bias: bool = eqx.field(static=True, default=False)
+
+    def f(self, x, u):
+        """``x_{k+1} = disc(xdot)`` with the bias states carried unchanged."""
+        fc = lambda xc, uc: state_derivative(self.robot, xc, uc)
+        xn = C.discretise(self.method, fc, x[:N_CORE], u, self.Ts, self.substeps)
+        return C.with_bias_transition(xn, x, N_CORE, self.bias)
+
+    def h(self, x, u):
+        """``(q_m^a + b_qm, y_acc(q_a, qd_a, qdd_a) + b_acc)``."""
+        r = self.robot
+        qa, qm, qda, qdm = x[0:2], x[2:4], x[4:6], x[6:8]
+        b_qm, b_acc = C.split_bias(x, N_CORE, self.bias)
+        qdda = arm_acceleration(r, qa, qm, qda, qdm)
+        return jnp.concatenate([qm + b_qm, accelerometer(r, qa, qda, qdda) + b_acc])
+
+    def G(self, x):
+        """Noise map ``(nx, nv)``: torque disturbances into the velocities."""
+        dt = x.dtype
+        Gc = jnp.zeros((N_CORE, 4), dtype=dt)
+        Gc = Gc.at[4:6, 0:2].set(self.Ts * mass_matrix_inverse(self.robot, x[0:2]))
+        Gc = Gc.at[6:8, 2:4].set(jnp.diag(self.Ts / self.robot.motor_inertia))
+        if not self.bias:
+            return Gc
+        G = jnp.zeros((N_CORE + C.N_BIAS, 4 + C.N_BIAS), dtype=dt)
+        return G.at[:N_CORE, :4].set(Gc).at[N_CORE:, 4:].set(jnp.eye(C.N_BIAS, dtype=dt))
+
+
+def nonlinear(
+    robot: TwoLinkFlexible,
+    Ts: float,
+    bias: bool = False,
+    *,
+    method: str = "euler",
+    substeps: int = 1,
+    qa0=(0.0, 0.0),
+    torque_std=(30.0, 10.0, 30.0, 10.0),
+    qm_std: float = C.QM_STD,
+    acc_std: float = C.ACC_STD,
+) -> NonlinearGaussianSSM:
+    """Build estimation model 1 as a :class:`~jaxfusion.NonlinearGaussianSSM`.
+
+    Args:
+        robot: the (nominal) robot parameters.
+        Ts: sample time [s], ``> 0``.
+        bias: add the four bias states (random walks) after the eight physical states.
+        method: ``"euler"`` (the seed's, default) or ``"rk4"``.
+        substeps: integration sub-steps per sample.
+        qa0: arm angles ``(2,)`` of the prior mean; the prior is the static equilibrium there.
+        torque_std: std of ``v = (w_a1, w_a2, w_m1, w_m2)`` [N m] (``Q = diag(std^2)``).
+        qm_std, acc_std: measurement noise std (``R`` diagonal).
+
+    Returns:
+        The model; replace ``Q``, ``R``, ``m0``, ``P0`` with ``eqx.tree_at``.
+    """
+    C.check_common(Ts, method, ("euler", "rk4"), substeps)
+    qa0 = as_array("qa0", qa0, shape=(2,)).astype(robot.l.dtype)
+    torque_std = as_array("torque_std", torque_std, shape=(4,))
+    dt = robot.l.dtype
+    mod = NonlinearModel(robot, float(Ts), method, int(substeps), bool(bias))
+    m0 = static_state(robot, qa0)
+    P0 = C.diag_sq(1e-3, 1e-3, 1e-3, 1e-3, 1e-2, 1e-2, 1e-2, 1e-2, dtype=dt)
+    Q = jnp.diag(torque_std.astype(dt) ** 2)
+    Gdummy = jnp.zeros((N_CORE, 4), dtype=dt)
+    _, Q, m0, P0 = C.augment_noise(Gdummy, Q, m0, P0, bias)
+    R = C.diag_sq(qm_std, qm_std, acc_std, acc_std, dtype=dt)
+    return NonlinearGaussianSSM(mod.f, mod.h, Q, R, m0, P0, G=mod.G)

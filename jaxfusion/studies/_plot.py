@@ -1,0 +1,43 @@
+"""Matplotlib helpers shared by the studies (headless backend, consistent style)."""
+
+from __future__ import annotations
+
+import os
+
+import matplotlib
+
+matplotlib.use("Agg", force=False)
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def new_figure(w: float = 6.4, h: float = 4.8):
+    fig, ax = plt.subplots(figsize=(w, h))
+    return fig, ax
+
+
+def save(fig, path: str) -> str:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def path_axes(ax, tcp_ref, eval_mask, start, home=None, label="reference"):
+    """Draw a TCP path like the seed's figure: whole path thin, evaluation part bold,
+    the start point and (optionally) the TCP at ``q_a = 0`` marked.  Units: mm."""
+    p = 1000 * np.asarray(tcp_ref)
+    m = np.asarray(eval_mask, dtype=bool)
+    ax.plot(p[:, 0], p[:, 1], color="0.6", lw=1.0, label=f"{label} (whole)")
+    pe = np.where(m[:, None], p, np.nan)
+    ax.plot(pe[:, 0], pe[:, 1], color="k", lw=2.2, label="evaluation part")
+    s = 1000 * np.asarray(start)
+    ax.plot(s[0], s[1], "o", ms=8, mfc="none", mec="tab:red", mew=2, label="start point")
+    if home is not None:
+        h = 1000 * np.asarray(home)
+        ax.plot(h[0], h[1], "x", ms=9, color="tab:blue", mew=2, label="TCP at $q_a=0$")
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("z [mm]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
