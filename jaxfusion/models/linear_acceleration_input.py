@@ -129,5 +129,3 @@ def acceleration_input_signal(
     return jax.vmap(lambda q, w, a: arm_acceleration_from_accelerometer(robot, q, w, a))(
         qm, qd, y_acc
     )
-
-

@@ -5,9 +5,10 @@ driven by the jerk of the arm reference ``u = dddq_r`` (2) and a jerk disturbanc
 
 .. math::
 
-    x_{k+1} = F x_k + G_u u_k + G_v v_k,\quad
-    F = \begin{pmatrix} I & T_s I & \tfrac{T_s^2}{2} I\\ 0 & I & T_s I\\ 0 & 0 & I\end{pmatrix},\quad
-    G_u = G_v = \begin{pmatrix} \tfrac{T_s^3}{6} I\\ \tfrac{T_s^2}{2} I\\ T_s I\end{pmatrix}
+    x_{k+1} = F x_k + G_u u_k + G_v v_k,
+
+    F = \begin{pmatrix} I & T_s I & T_s^2/2\, I\\ 0 & I & T_s I\\ 0 & 0 & I\end{pmatrix},
+    \quad G_u = G_v = \begin{pmatrix} T_s^3/6\, I\\ T_s^2/2\, I\\ T_s I\end{pmatrix}
 
 (the exact zero-order-hold discretisation of ``dddq = u + v``).  Measurements:
 ``y = (q_a + T^{-1}(M_a qdd_a + C + G) + b_qm,  y_acc(q_a, qd_a, qdd_a) + b_acc)`` — the motor

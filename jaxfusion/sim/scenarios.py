@@ -84,9 +84,7 @@ def sim2(nominal: TwoLinkFlexible | None = None) -> Scenario:
     """SIM2: errors in the dynamics and the accelerometer model, plus biases."""
     nominal = TwoLinkFlexible() if nominal is None else nominal
     true = _dyn_errors(_acc_errors(nominal))
-    return Scenario(
-        name="SIM2", true=true, nominal=nominal, noise=SensorNoise(qm_bias=_BIAS_QM)
-    )
+    return Scenario(name="SIM2", true=true, nominal=nominal, noise=SensorNoise(qm_bias=_BIAS_QM))
 
 
 def sim3(nominal: TwoLinkFlexible | None = None) -> Scenario:

@@ -28,6 +28,7 @@ def run_simulation(
     qm_tcp = jax.vmap(lambda q: tcp(sc.nominal, q))(log.y[:, 0:2])
     base = 1000 * np.linalg.norm(np.asarray(qm_tcp - log.tcp), axis=1)
     defl = np.asarray(log.x[:, 0:2] - log.x[:, 2:4])
+    speed = np.linalg.norm(np.diff(np.asarray(log.tcp), axis=0), axis=1) / sc.Ts
     summary = {
         "scenario": sc.name,
         "samples": int(log.t.shape[0]),
@@ -37,7 +38,7 @@ def run_simulation(
         "tracking_rmse_mm": float(np.sqrt(np.mean(err[m] ** 2))),
         "tracking_max_mm": float(err.max()),
         "motor_angle_tcp_rmse_mm": float(np.sqrt(np.mean(base[m] ** 2))),
-        "max_tcp_speed_m_s": float(np.max(np.linalg.norm(np.diff(np.asarray(log.tcp), axis=0), axis=1)) / sc.Ts),
+        "max_tcp_speed_m_s": float(np.max(speed)),
         "max_deflection_mrad": float(1000 * np.abs(defl).max()),
         "max_torque_Nm": [float(v) for v in np.abs(np.asarray(log.u)).max(axis=0)],
     }
@@ -50,8 +51,14 @@ def run_simulation(
         _plot.path_axes(
             ax, log.tcp_ref, log.eval_mask, traj.start, home=tcp(sc.nominal, jnp.zeros(2))
         )
-        ax.plot(1000 * np.asarray(log.tcp[:, 0]), 1000 * np.asarray(log.tcp[:, 1]), "--",
-                color="tab:orange", lw=1, label="true TCP")
+        ax.plot(
+            1000 * np.asarray(log.tcp[:, 0]),
+            1000 * np.asarray(log.tcp[:, 1]),
+            "--",
+            color="tab:orange",
+            lw=1,
+            label="true TCP",
+        )
         ax.set_title(f"{sc.name}: TCP path (clockwise), {summary['duration_s']:.2f} s")
         ax.legend(loc="best", fontsize=8)
         files.append(_plot.save(fig, os.path.join(out, "path.png")))
