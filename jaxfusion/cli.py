@@ -30,6 +30,29 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_estimate(args) -> int:
+    from .studies.estimate import estimate_from_file
+
+    s = estimate_from_file(args.data, args.observer, args.out, bias=args.bias)
+    line = f"{s['observer']} on {s['samples']} samples (Ts = {1000 * s['Ts']:.3f} ms)"
+    if "rmse_mm" in s:
+        line += f": TCP error vs measured rms {s['rmse_mm']:.3f} mm, max {s['max_mm']:.3f} mm"
+    print(line)
+    for f in s["files"]:
+        print(f"  wrote {f}")
+    return 0
+
+
+def cmd_study(args) -> int:
+    from . import studies
+
+    runner = studies.STUDIES.get(args.name)
+    if runner is None:
+        raise ValueError(f"study must be one of {sorted(studies.STUDIES)}, got {args.name!r}")
+    print(runner(args))
+    return 0
+
+
 def cmd_demo(args) -> int:
     """Everything the README promises, at a modest size, into ``args.out``."""
     from .studies.report import run_demo
@@ -49,6 +72,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="out/simulate", help="output folder")
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(fn=cmd_simulate)
+
+    e = sub.add_parser("estimate", help="run an observer on a recorded log")
+    e.add_argument("--data", required=True, help="log file (.npz, .csv or .mat)")
+    e.add_argument("--observer", default="OBS1", help="OBS1 .. OBS6")
+    e.add_argument("--bias", action="store_true", help="add bias states to the model")
+    e.add_argument("--out", default="out/estimate")
+    e.set_defaults(fn=cmd_estimate)
+
+    st = sub.add_parser("study", help="run one of the seed's studies")
+    st.add_argument("name", help="observers, covariance, em or calibration")
+    st.add_argument("--scenario", default="SIM1", help="SIM1, SIM2 or SIM3 (observers study)")
+    st.add_argument("--out", default=None, help="output folder (default out/<study>)")
+    st.add_argument("--size", choices=("tiny", "small", "full"), default="small")
+    st.add_argument("--seed", type=int, default=0)
+    st.set_defaults(fn=cmd_study)
 
     d = sub.add_parser("demo", help="run the seed's studies at a modest size, write a report")
     d.add_argument("--out", default="demo_out")

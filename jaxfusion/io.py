@@ -22,6 +22,7 @@ CSV: a header row with these names, comma separated.  NPZ: one 1-D array per col
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,9 +68,13 @@ def _columns_from_file(path: str) -> dict[str, np.ndarray]:
         if not names or names == [""]:
             raise ValueError(f"{path}: the CSV file has no header row")
         try:
-            data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
         except ValueError as e:
             raise ValueError(f"{path}: malformed CSV data ({e})") from None
+        if data.shape[0] == 0:
+            raise ValueError(f"{path}: the CSV file has a header but no data rows")
         if data.shape[1] != len(names):
             raise ValueError(
                 f"{path}: header has {len(names)} columns but the rows have {data.shape[1]}"
