@@ -1,0 +1,21 @@
+"""Noise covariances: R from data, Q by gradient optimisation (Alt. 1), by EM and by Alt. 2.
+
+All Q methods share one jitted EKF/EKS likelihood (:mod:`.likelihood`).
+"""
+
+from .covariance import estimate_R as estimate_R
+from .em import EMResult as EMResult
+from .em import alt2 as alt2
+from .em import em as em
+from .em import em_batch as em_batch
+from .em import q_update as q_update
+from .likelihood import negative_log_likelihood as negative_log_likelihood
+from .likelihood import output_error as output_error
+from .likelihood import with_Q as with_Q
+from .optimise import OptimiseResult as OptimiseResult
+from .optimise import make_loss as make_loss
+from .optimise import optimise_Q as optimise_Q
+from .optimise import run_optimiser as run_optimiser
+from .parameterisation import CovarianceParam as CovarianceParam
+from .parameterisation import block_mask as block_mask
+from .parameterisation import from_matrix as from_matrix

@@ -1,0 +1,161 @@
+r"""Alt. 1: Q by gradient-based optimisation through the filter (optax).
+
+Minimises either the negative log-likelihood (no truth needed) or the seed's criterion, the
+TCP error of the EKF on a record with known truth, over an unconstrained parameterisation of
+``Q`` (:mod:`.parameterisation`), so every step yields a valid covariance.  The whole loop is
+one ``lax.scan`` (jit-compiled once, ``vmap``-able over starting values); early stopping
+keeps the best iterate and freezes the parameters once ``patience`` steps pass without an
+improvement of at least ``min_delta`` (relative).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optax
+
+from .._checks import check_positive, check_spd
+from .._types import Array, Float
+from ..ssm import NonlinearGaussianSSM
+from .likelihood import check_target, negative_log_likelihood, output_error, with_Q
+from .parameterisation import CovarianceParam, from_matrix
+
+
+class OptimiseResult(NamedTuple):
+    """Result of :func:`optimise_Q`.
+
+    Attributes:
+        Q: best covariance found ``(nv, nv)``.
+        loss: its loss (scalar).
+        history: loss at every step ``(steps,)`` (the loss *before* that step's update).
+        best_step: index of the best step.
+        stopped_at: step at which early stopping froze the parameters (``steps`` if never).
+    """
+
+    Q: Float[Array, "nv nv"]
+    loss: Float[Array, ""]
+    history: Float[Array, " steps"]
+    best_step: Array
+    stopped_at: Array
+
+
+def make_loss(
+    model: NonlinearGaussianSSM,
+    ys,
+    us=None,
+    *,
+    objective: str = "nll",
+    output: Callable | None = None,
+    target=None,
+    mask=None,
+) -> Callable[[CovarianceParam], Array]:
+    """The scalar loss ``param -> loss(model with Q = param.matrix())``.
+
+    ``objective="nll"``: negative log-likelihood per sample.  ``objective="output"``: the mean
+    squared output error (needs ``output``, ``target`` and optionally ``mask``).
+    """
+    if objective == "nll":
+        N = jnp.shape(ys)[0]
+        return lambda p: negative_log_likelihood(with_Q(model, p.matrix()), ys, us) / N
+    if objective == "output":
+        if output is None or target is None:
+            raise ValueError("objective='output' needs output= and target=")
+        target, mask = check_target(target, jnp.shape(ys)[0], mask)
+        return lambda p: output_error(with_Q(model, p.matrix()), ys, us, output, target, mask)
+    raise ValueError(f"objective must be 'nll' or 'output', got {objective!r}")
+
+
+def run_optimiser(
+    loss_fn: Callable,
+    param: CovarianceParam,
+    optimizer: optax.GradientTransformation,
+    steps: int,
+    patience: int,
+    min_delta: float,
+):
+    """Pure optimisation loop (``lax.scan``); returns ``(best_param, best_loss, history,
+    best_step, stopped_at)``.  Usable under ``jit`` and ``vmap`` (over ``param``)."""
+    params, static = eqx.partition(param, eqx.is_inexact_array)
+    value_and_grad = jax.value_and_grad(lambda p: loss_fn(eqx.combine(p, static)))
+    opt_state = optimizer.init(params)
+    inf = jnp.asarray(jnp.inf, dtype=param.theta.dtype)
+
+    def step(carry, k):
+        p, s, best_p, best_l, best_k, stopped = carry
+        loss, g = value_and_grad(p)
+        loss = jnp.where(jnp.isfinite(loss), loss, inf)
+        bar = jnp.where(jnp.isfinite(best_l), best_l - min_delta * jnp.abs(best_l), inf)
+        improved = loss < bar
+        best_p = jax.tree_util.tree_map(lambda a, b: jnp.where(improved, a, b), p, best_p)
+        best_k = jnp.where(improved, k, best_k)
+        best_l = jnp.where(improved, loss, best_l)
+        stopped = jnp.where((k - best_k > patience) & (stopped == steps), k, stopped)
+        g = jax.tree_util.tree_map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
+        upd, s_new = optimizer.update(g, s, p)
+        p_new = optax.apply_updates(p, upd)
+        frozen = stopped < steps
+        p = jax.tree_util.tree_map(lambda a, b: jnp.where(frozen, b, a), p_new, p)
+        s = jax.tree_util.tree_map(lambda a, b: jnp.where(frozen, b, a), s_new, s)
+        return (p, s, best_p, best_l, best_k, stopped), loss
+
+    init = (params, opt_state, params, inf, jnp.asarray(0), jnp.asarray(steps))
+    (_, _, best_p, best_l, best_k, stopped), hist = jax.lax.scan(step, init, jnp.arange(steps))
+    return eqx.combine(best_p, static), best_l, hist, best_k, stopped
+
+
+def optimise_Q(
+    model: NonlinearGaussianSSM,
+    ys,
+    us=None,
+    *,
+    objective: str = "nll",
+    output: Callable | None = None,
+    target=None,
+    mask=None,
+    kind: str = "diag",
+    trainable=None,
+    steps: int = 100,
+    learning_rate: float = 0.1,
+    patience: int = 20,
+    min_delta: float = 1e-4,
+    optimizer: optax.GradientTransformation | None = None,
+) -> OptimiseResult:
+    """Estimate ``Q`` by gradient descent through the EKF, starting from ``model.Q``.
+
+    Args:
+        model: the model; its ``Q`` is the starting value (must be positive definite).
+        ys, us: the record.
+        objective: ``"nll"`` (negative log-likelihood per sample) or ``"output"`` (mean squared
+            error of ``output(states)`` against ``target`` on ``mask`` — the seed's TCP
+            criterion when ``output`` maps states to the TCP).
+        kind: ``"diag"`` (log-variances) or ``"full"`` (log-Cholesky) parameterisation.
+        trainable: optional mask over the parameter vector (see :func:`from_matrix`).
+        steps, learning_rate, patience, min_delta: Adam steps, its step size (in the
+            log-parameter space), and the early-stopping rule.
+        optimizer: any optax transformation (overrides ``learning_rate``).
+
+    Returns:
+        :class:`OptimiseResult`.
+
+    Raises:
+        ValueError: non-positive-definite starting ``Q``, a record with fewer than 2 samples,
+            NaN in ``target``, bad ``kind``/``objective``/``steps``.
+    """
+    check_spd("Q0 (model.Q)", model.Q)
+    if jnp.shape(ys)[0] < 2:
+        raise ValueError(f"ys must have at least 2 samples, got {jnp.shape(ys)[0]}")
+    if int(steps) < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    check_positive("learning_rate", learning_rate)
+    param = from_matrix(model.Q, kind, trainable)
+    loss_fn = make_loss(model, ys, us, objective=objective, output=output, target=target, mask=mask)
+    opt = optax.adam(learning_rate) if optimizer is None else optimizer
+    run = eqx.filter_jit(run_optimiser)
+    best, loss, hist, best_k, stopped = run(
+        loss_fn, param, opt, int(steps), int(patience), float(min_delta)
+    )
+    return OptimiseResult(best.matrix(), loss, hist, best_k, stopped)
