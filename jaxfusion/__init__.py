@@ -11,7 +11,14 @@ The package never changes global JAX settings on import; enable float64 yourself
 ``jax.config.update("jax_enable_x64", True)`` when you want it (the CLI does).
 """
 
+from . import calibration as calibration
+from . import filters as filters
+from . import models as models
 from . import robot as robot
+from . import sim as sim
+from . import tuning as tuning
+from .filters import ekf as ekf
+from .filters import eks as eks
 from .ssm import FilterResult as FilterResult
 from .ssm import NonlinearGaussianSSM as NonlinearGaussianSSM
 from .ssm import SmootherResult as SmootherResult

@@ -1,6 +1,10 @@
 """The ``jaxfusion`` command line.
 
     jaxfusion simulate --scenario SIM2 --out DIR
+    jaxfusion study observers --scenario SIM1 --out DIR
+    jaxfusion study covariance | em | calibration [--size tiny|small|full] --out DIR
+    jaxfusion estimate --data FILE --observer OBS1 --out DIR
+    jaxfusion calibrate --data FILE
     jaxfusion demo --out DIR
 
 Errors in the input (a bad scenario name, a malformed data file, ...) print one line
@@ -43,6 +47,13 @@ def cmd_estimate(args) -> int:
     return 0
 
 
+def cmd_calibrate(args) -> int:
+    from .calibration import calibrate_from_file, format_calibration
+
+    print(format_calibration(calibrate_from_file(args.data)))
+    return 0
+
+
 def cmd_study(args) -> int:
     from . import studies
 
@@ -79,6 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--bias", action="store_true", help="add bias states to the model")
     e.add_argument("--out", default="out/estimate")
     e.set_defaults(fn=cmd_estimate)
+
+    c = sub.add_parser("calibrate", help="calibrate an accelerometer from a recorded experiment")
+    c.add_argument("--data", required=True, help="experiment file (.csv, .npz or .mat)")
+    c.set_defaults(fn=cmd_calibrate)
 
     st = sub.add_parser("study", help="run one of the seed's studies")
     st.add_argument("name", help="observers, covariance, em or calibration")

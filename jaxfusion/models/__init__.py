@@ -7,6 +7,7 @@ All four put ``q_a`` first in the state, so :func:`tcp_from_states` serves every
 from . import discretisation as discretisation
 from .acceleration_input import acceleration_input as acceleration_input
 from .data import MODEL_NAMES as MODEL_NAMES
+from .data import TCPOutput as TCPOutput
 from .data import model_data as model_data
 from .data import motor_angle_tcp as motor_angle_tcp
 from .data import tcp_from_states as tcp_from_states

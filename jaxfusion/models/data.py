@@ -8,6 +8,7 @@ motor angles, accelerometer) and, for model 2, ``jerk_ref`` (N, 2: arm reference
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -53,6 +54,16 @@ def tcp_from_states(robot: TwoLinkFlexible, states: Float[Array, "*N nx"]) -> Fl
     flat = states.reshape(-1, states.shape[-1])
     p = jax.vmap(lambda x: tcp(robot, x[0:2]))(flat)
     return p.reshape(states.shape[:-1] + (2,))
+
+
+class TCPOutput(eqx.Module):
+    """``states (..., nx) -> TCP (..., 2)`` as a pytree (the robot's arrays are leaves), for
+    losses that compare the TCP with a known truth (:mod:`jaxfusion.tuning`)."""
+
+    robot: TwoLinkFlexible
+
+    def __call__(self, states):
+        return tcp_from_states(self.robot, states)
 
 
 def motor_angle_tcp(robot: TwoLinkFlexible, qm: Float[Array, "N 2"]) -> Float[Array, "N 2"]:

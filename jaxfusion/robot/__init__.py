@@ -4,6 +4,7 @@
 :mod:`.params`); every model quantity is a function ``fn(robot, ...)``.
 """
 
+from . import sixaxis as sixaxis
 from .accelerometer import accelerometer as accelerometer
 from .accelerometer import (
     arm_acceleration_from_accelerometer as arm_acceleration_from_accelerometer,

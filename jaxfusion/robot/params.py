@@ -56,8 +56,9 @@ class TwoLinkFlexible(eqx.Module):
     eta: Float[Array, "2"] = eqx.field(default_factory=lambda: _f(160.0, 120.0))
     # ~5e-3 kg m^2 servo motors; arm side eta^2 Jm = 128 and 72 kg m^2.
     Jm: Float[Array, "2"] = eqx.field(default_factory=lambda: _f(5.0e-3, 5.0e-3))
-    # Stiffness chosen so the lowest mechanical resonance (motors free) is ~12 Hz and the
-    # second ~28 Hz at mid-workspace; with the motors held the first drops to ~7.5 Hz.
+    # Stiffness chosen so the lowest mechanical resonance (motors free) is ~11 Hz and the
+    # second ~22 Hz at mid-workspace (q_a = (1.2, -1.5)); with the motors held the first drops
+    # to ~8.5 Hz.  (Arm stretched out, q_a = 0: 12 and 31 Hz free, 7.2 Hz held.)
     k: Float[Array, "2"] = eqx.field(default_factory=lambda: _f(1.0e6, 1.0e5))
     # Hardening gearbox: at 2 mrad deflection the cubic term adds ~10 % stiffness.
     k3: Float[Array, "2"] = eqx.field(default_factory=lambda: _f(2.5e10, 2.5e9))

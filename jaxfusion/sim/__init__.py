@@ -13,6 +13,7 @@ from .scenarios import sim3 as sim3
 from .simulator import SimLog as SimLog
 from .simulator import initial_state as initial_state
 from .simulator import simulate as simulate
+from .simulator import simulate_jit as simulate_jit
 from .simulator import still_record as still_record
 from .trajectory import Path as Path
 from .trajectory import Trajectory as Trajectory

@@ -42,7 +42,7 @@ def default_gains(robot: TwoLinkFlexible, bandwidth: float = 25.0) -> PIDGains:
     """PID gains placing a critically damped pair at ``bandwidth`` rad/s for the total
     (arm + motor) inertia of each axis at mid-workspace, with the integrator 10× slower.
 
-    25 rad/s (4 Hz) sits well below the first resonance (~7.5 Hz with motors held).
+    25 rad/s (4 Hz) sits well below the first resonance (~8.5 Hz with motors held).
     """
     from ..robot.dynamics import mass_matrix
 

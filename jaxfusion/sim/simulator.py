@@ -129,6 +129,10 @@ def simulate(
     )
 
 
+simulate_jit = jax.jit(simulate)
+"""``jax.jit(simulate)``, compiled once per (scenario structure, trajectory length)."""
+
+
 def still_record(
     scenario: Scenario, key: PRNGKeyArray, duration: float = 2.0, qa=(1.2, -1.5)
 ) -> SimLog:
@@ -136,4 +140,4 @@ def still_record(
     from .trajectory import hold_trajectory
 
     traj = hold_trajectory(scenario.nominal, scenario.Ts, jnp.asarray(qa, dtype=float), duration)
-    return simulate(scenario, traj, key)
+    return simulate_jit(scenario, traj, key)

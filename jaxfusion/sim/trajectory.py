@@ -138,6 +138,13 @@ def _check_path(path: Path) -> None:
     check_positive("path.speed", path.speed)
     if not 0.0 <= path.blend < 1.0:
         raise ValueError(f"path.blend must be in [0, 1), got {path.blend}")
+    n = pts.shape[0] - 1
+    first, last = path.eval_moves
+    if not (-n <= first < n and -n <= last < n) or first % n > last % n:
+        raise ValueError(
+            f"path.eval_moves must be (first, last) move indices with first <= last for a path "
+            f"of {n} move(s), got {tuple(path.eval_moves)}"
+        )
 
 
 def make_trajectory(
@@ -189,7 +196,7 @@ def make_trajectory(
         raise ValueError(f"path is not inside the workspace: {e}") from None
     first, last = path.eval_moves
     n_moves = len(durs)
-    last = last % n_moves
+    first, last = first % n_moves, last % n_moves
     t_eval0 = starts[first]
     t_eval1 = starts[last] + durs[last]
     eval_mask = (t >= t_eval0) & (t <= t_eval1)

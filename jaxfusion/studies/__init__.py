@@ -18,4 +18,33 @@ def _observers(args) -> str:
     return format_table(r) + "\n\nwrote " + ", ".join(r["files"])
 
 
-STUDIES = {"observers": _observers}
+def _covariance(args) -> str:
+    from .covariance import covariance_study, format_table
+
+    out = args.out or os.path.join("out", "covariance")
+    r = covariance_study(args.size, out=out, seed=args.seed)
+    return format_table(r) + "\n\nwrote " + ", ".join(r["files"])
+
+
+def _em(args) -> str:
+    from .em import em_study, format_table
+
+    out = args.out or os.path.join("out", "em")
+    r = em_study(args.size, out=out, seed=args.seed)
+    return format_table(r) + "\n\nwrote " + ", ".join(r["files"])
+
+
+def _calibration(args) -> str:
+    from .calibration import calibration_study, format_table
+
+    out = args.out or os.path.join("out", "calibration")
+    r = calibration_study(args.size, out=out, seed=args.seed)
+    return format_table(r) + "\n\nwrote " + ", ".join(r["files"])
+
+
+STUDIES = {
+    "observers": _observers,
+    "covariance": _covariance,
+    "em": _em,
+    "calibration": _calibration,
+}

@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 
 from ..filters import ekf, ekf_init, ekf_step, eks
 from ..models import BUILDERS, model_data, motor_angle_tcp, tcp_from_states
-from ..sim import get_scenario, make_trajectory, simulate
+from ..sim import get_scenario, make_trajectory, simulate_jit
 from ..sim.trajectory import default_path
 from . import _plot
 from .timing import time_online
@@ -150,7 +150,7 @@ def observer_study(
     """
     sc = get_scenario(scenario)
     traj = make_trajectory(sc.nominal, sc.Ts, default_path() if path is None else path)
-    log = jax.jit(simulate)(sc, traj, jax.random.PRNGKey(seed))
+    log = simulate_jit(sc, traj, jax.random.PRNGKey(seed))
     qa0 = traj.qa[0]
     specs = available_observers() if observers is None else observers
     opts = {"num_particles": num_particles}

@@ -10,7 +10,7 @@ import numpy as np
 
 from .. import io as jio
 from ..robot.kinematics import tcp
-from ..sim import get_scenario, make_trajectory, simulate
+from ..sim import get_scenario, make_trajectory, simulate_jit
 from ..sim.trajectory import Path, default_path
 from . import _plot
 
@@ -22,7 +22,7 @@ def run_simulation(
     and ``path.png``.  Returns ``(log, summary dict, written files)``."""
     sc = get_scenario(scenario)
     traj = make_trajectory(sc.nominal, sc.Ts, default_path() if path is None else path)
-    log = jax.jit(simulate)(sc, traj, jax.random.PRNGKey(seed))
+    log = simulate_jit(sc, traj, jax.random.PRNGKey(seed))
     err = 1000 * np.linalg.norm(np.asarray(log.tcp - log.tcp_ref), axis=1)
     m = np.asarray(log.eval_mask)
     qm_tcp = jax.vmap(lambda q: tcp(sc.nominal, q))(log.y[:, 0:2])

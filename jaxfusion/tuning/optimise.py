@@ -43,6 +43,31 @@ class OptimiseResult(NamedTuple):
     stopped_at: Array
 
 
+class Loss(eqx.Module):
+    """A scalar loss of a :class:`CovarianceParam`; its arrays (model, record) are pytree
+    leaves, so one compiled optimiser serves every record of the same shapes.
+
+    ``objective="nll"``: negative log-likelihood per sample.  ``objective="output"``: mean
+    squared error of ``output(states)`` against ``target`` on ``mask``.  ``output`` should be
+    an ``eqx.Module`` (e.g. :class:`jaxfusion.models.TCPOutput`) or a module-level function,
+    so that it compares equal between calls and does not trigger recompilation.
+    """
+
+    model: NonlinearGaussianSSM
+    ys: Array
+    us: Array | None
+    target: Array | None
+    mask: Array | None
+    output: Callable | None
+    objective: str = eqx.field(static=True)
+
+    def __call__(self, p: CovarianceParam) -> Array:
+        model = with_Q(self.model, p.matrix())
+        if self.objective == "nll":
+            return negative_log_likelihood(model, self.ys, self.us) / self.ys.shape[0]
+        return output_error(model, self.ys, self.us, self.output, self.target, self.mask)
+
+
 def make_loss(
     model: NonlinearGaussianSSM,
     ys,
@@ -52,20 +77,17 @@ def make_loss(
     output: Callable | None = None,
     target=None,
     mask=None,
-) -> Callable[[CovarianceParam], Array]:
-    """The scalar loss ``param -> loss(model with Q = param.matrix())``.
-
-    ``objective="nll"``: negative log-likelihood per sample.  ``objective="output"``: the mean
-    squared output error (needs ``output``, ``target`` and optionally ``mask``).
-    """
+) -> Loss:
+    """The scalar loss ``param -> loss(model with Q = param.matrix())`` (see :class:`Loss`)."""
+    ys = jnp.asarray(ys)
+    us = None if us is None else jnp.asarray(us)
     if objective == "nll":
-        N = jnp.shape(ys)[0]
-        return lambda p: negative_log_likelihood(with_Q(model, p.matrix()), ys, us) / N
+        return Loss(model, ys, us, None, None, None, "nll")
     if objective == "output":
         if output is None or target is None:
             raise ValueError("objective='output' needs output= and target=")
-        target, mask = check_target(target, jnp.shape(ys)[0], mask)
-        return lambda p: output_error(with_Q(model, p.matrix()), ys, us, output, target, mask)
+        target, mask = check_target(target, ys.shape[0], mask)
+        return Loss(model, ys, us, target, mask, output, "output")
     raise ValueError(f"objective must be 'nll' or 'output', got {objective!r}")
 
 
@@ -105,6 +127,9 @@ def run_optimiser(
     init = (params, opt_state, params, inf, jnp.asarray(0), jnp.asarray(steps))
     (_, _, best_p, best_l, best_k, stopped), hist = jax.lax.scan(step, init, jnp.arange(steps))
     return eqx.combine(best_p, static), best_l, hist, best_k, stopped
+
+
+_run_optimiser_jit = eqx.filter_jit(run_optimiser)
 
 
 def optimise_Q(
@@ -154,8 +179,7 @@ def optimise_Q(
     param = from_matrix(model.Q, kind, trainable)
     loss_fn = make_loss(model, ys, us, objective=objective, output=output, target=target, mask=mask)
     opt = optax.adam(learning_rate) if optimizer is None else optimizer
-    run = eqx.filter_jit(run_optimiser)
-    best, loss, hist, best_k, stopped = run(
+    best, loss, hist, best_k, stopped = _run_optimiser_jit(
         loss_fn, param, opt, int(steps), int(patience), float(min_delta)
     )
     return OptimiseResult(best.matrix(), loss, hist, best_k, stopped)
