@@ -57,12 +57,43 @@ class Record:
 def _columns_from_file(path: str) -> dict[str, np.ndarray]:
     if not os.path.exists(path):
         raise ValueError(f"data file not found: {path}")
+    if not os.path.isfile(path):
+        raise ValueError(f"data file is not a regular file: {path}")
     ext = os.path.splitext(path)[1].lower()
+    if ext not in (".npz", ".csv", ".mat"):
+        raise ValueError(f"data file must be .npz, .csv or .mat, got {path!r}")
+    try:
+        return _read_columns(path, ext)
+    except UnicodeDecodeError as e:
+        raise ValueError(f"{path}: not a UTF-8 text file ({e.reason} at byte {e.start})") from None
+    except ValueError:
+        raise
+    except Exception as e:  # corrupt or foreign files: BadZipFile, EOFError, MatReadError, ...
+        msg = (str(e).strip().splitlines() or [""])[0]
+        raise ValueError(
+            f"{path}: cannot read the {ext[1:].upper()} file ({type(e).__name__}: {msg})"
+        ) from None
+
+
+def _read_columns(path: str, ext: str) -> dict[str, np.ndarray]:
     if ext == ".npz":
-        with np.load(path, allow_pickle=False) as z:
-            return {k: np.asarray(z[k]) for k in z.files}
+        try:
+            z = np.load(path, allow_pickle=False)
+        except ValueError:
+            raise ValueError(f"{path}: not an NPZ file (pickled data is never loaded)") from None
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise ValueError(f"{path}: not an NPZ archive of columns (a single .npy array?)")
+        with z:
+            cols = {}
+            for k in z.files:
+                try:
+                    cols[k] = np.asarray(z[k])
+                except ValueError as e:  # e.g. an object array: never unpickled
+                    msg = (str(e).strip().splitlines() or [""])[0]
+                    raise ValueError(f"{path}: cannot load column {k!r} ({msg})") from None
+            return cols
     if ext == ".csv":
-        with open(path, encoding="utf-8") as fh:
+        with open(path, encoding="utf-8-sig") as fh:  # -sig: skip a byte-order mark
             header = fh.readline().strip()
         names = [h.strip() for h in header.split(",")]
         if not names or names == [""]:
@@ -80,14 +111,16 @@ def _columns_from_file(path: str) -> dict[str, np.ndarray]:
                 f"{path}: header has {len(names)} columns but the rows have {data.shape[1]}"
             )
         return {n: data[:, i] for i, n in enumerate(names)}
-    if ext == ".mat":
-        try:
-            from scipy.io import loadmat
-        except ImportError:  # pragma: no cover
-            raise ValueError("reading .mat files needs scipy (pip install scipy)") from None
+    try:
+        from scipy.io import loadmat
+    except ImportError:  # pragma: no cover
+        raise ValueError("reading .mat files needs scipy (pip install scipy)") from None
+    try:
         m = loadmat(path)
-        return {k: np.asarray(v) for k, v in m.items() if not k.startswith("__")}
-    raise ValueError(f"data file must be .npz, .csv or .mat, got {path!r}")
+    except ValueError as e:  # e.g. "Unknown mat file type"
+        msg = (str(e).strip().splitlines() or [""])[0]
+        raise ValueError(f"{path}: cannot read the MAT file ({msg})") from None
+    return {k: np.asarray(v) for k, v in m.items() if not k.startswith("__")}
 
 
 def _column(cols: dict, name: str, n: int | None, path: str) -> np.ndarray:

@@ -32,6 +32,25 @@ def _linearisation(robot, point):
     return np.asarray(jax.jacfwd(lambda z: state_derivative(robot, z, jnp.zeros(2)))(x))
 
 
+def _stable_eigenvalues(robot, points):
+    points = DEFAULT_POINTS if points is None else points
+    lams = [np.linalg.eigvals(_linearisation(robot, p)) for p in points]
+    return np.concatenate([lam[lam.real < -1e-9] for lam in lams])
+
+
+def _margin(lam, Ts, method):
+    z = Ts * lam
+    if method == "euler":
+        mu = 1 + z
+    elif method == "rk4":
+        mu = 1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24
+    elif method == "zoh":
+        mu = np.exp(z)
+    else:
+        raise ValueError(f"method must be 'euler', 'rk4' or 'zoh', got {method!r}")
+    return float(np.abs(mu).max())
+
+
 def stability_margin(robot: TwoLinkFlexible, Ts: float, method: str = "euler", points=None):
     """Largest ``|mu|`` over discrete eigenvalues ``mu`` of continuous-stable modes (< 1: stable).
 
@@ -39,30 +58,18 @@ def stability_margin(robot: TwoLinkFlexible, Ts: float, method: str = "euler", p
     or ``"zoh"`` (``mu = exp(Ts lambda)``, always < 1).  ``points``: operating points
     ``(q_a1, q_a2, speed)``; the speed sets the friction's linearisation.
     """
-    points = DEFAULT_POINTS if points is None else points
-    worst = 0.0
-    for p in points:
-        lam = np.linalg.eigvals(_linearisation(robot, p))
-        lam = lam[lam.real < -1e-9]
-        z = Ts * lam
-        if method == "euler":
-            mu = 1 + z
-        elif method == "rk4":
-            mu = 1 + z + z**2 / 2 + z**3 / 6 + z**4 / 24
-        elif method == "zoh":
-            mu = np.exp(z)
-        else:
-            raise ValueError(f"method must be 'euler', 'rk4' or 'zoh', got {method!r}")
-        worst = max(worst, float(np.abs(mu).max()))
-    return worst
+    return _margin(_stable_eigenvalues(robot, points), Ts, method)
 
 
 def stability_limit(robot: TwoLinkFlexible, method: str = "euler", points=None, hi=0.05):
-    """Largest sample time [s] at which :func:`stability_margin` stays below 1 (bisection)."""
+    """Largest sample time [s] at which :func:`stability_margin` stays below 1 (bisection on
+    the eigenvalues of the linearisations, computed once)."""
+    lam = _stable_eigenvalues(robot, points)
+    _margin(lam, 1e-3, method)  # validates ``method``
     lo = 0.0
     for _ in range(50):
         mid = 0.5 * (lo + hi)
-        if stability_margin(robot, mid, method, points) < 1.0:
+        if _margin(lam, mid, method) < 1.0:
             lo = mid
         else:
             hi = mid

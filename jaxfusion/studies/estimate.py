@@ -10,7 +10,7 @@ from .. import io as jio
 from ..models import tcp_from_states
 from ..robot.params import TwoLinkFlexible
 from . import _plot
-from .observers import OBSERVERS, run_observer
+from .observers import OBSERVERS, available_observers, run_observer
 
 
 def estimate_from_file(
@@ -25,12 +25,20 @@ def estimate_from_file(
     if observer.upper() not in specs:
         raise ValueError(f"observer must be one of {sorted(specs)}, got {observer!r}")
     spec = specs[observer.upper()]
+    if spec not in available_observers():
+        raise ValueError(f"observer {spec.name} ({spec.label}) is not available in this version")
     rec = jio.read_log(data)
     if spec.model == "linear_dynamics" and rec.jerk_ref is None:
         raise ValueError(f"{data}: observer {spec.name} needs the columns 'qref1', 'qref2'")
     robot = TwoLinkFlexible() if robot is None else robot
     Ts = rec.Ts
-    qa0 = np.asarray(rec.qa_ref[0] if rec.qa_ref is not None else rec.y[0, 0:2])
+    if rec.qa_ref is not None:
+        qa0 = np.asarray(rec.qa_ref[0])
+    else:  # the first sample where both motor angles were measured (NaN: missing)
+        seen = np.flatnonzero(np.all(np.isfinite(rec.y[:, 0:2]), axis=1))
+        if seen.size == 0:
+            raise ValueError(f"{data}: the columns 'qm1', 'qm2' have no finite sample")
+        qa0 = np.asarray(rec.y[seen[0], 0:2])
     xs = run_observer(spec, robot, Ts, rec, bias, qa0)
     p = np.asarray(tcp_from_states(robot, xs))
     os.makedirs(out, exist_ok=True)
@@ -48,8 +56,9 @@ def estimate_from_file(
     ax.plot(1000 * p[:, 0], 1000 * p[:, 1], lw=1.2, label=f"{spec.name} estimate")
     if rec.tcp is not None:
         e = 1000 * np.linalg.norm(p - rec.tcp, axis=1)
-        m = rec.eval_mask
-        summary.update(rmse_mm=float(np.sqrt(np.mean(e[m] ** 2))), max_mm=float(e[m].max()))
+        m = rec.eval_mask & np.isfinite(e)  # NaN in tcp_x/tcp_z: the tracker lost the target
+        if m.any():
+            summary.update(rmse_mm=float(np.sqrt(np.mean(e[m] ** 2))), max_mm=float(e[m].max()))
         ax.plot(1000 * rec.tcp[:, 0], 1000 * rec.tcp[:, 1], "k--", lw=1, label="measured TCP")
     ax.set_xlabel("x [mm]")
     ax.set_ylabel("z [mm]")
