@@ -551,7 +551,10 @@ def test_model_data(sim1):
     np.testing.assert_array_equal(ys, y[:, 0:2])
     np.testing.assert_array_equal(us, np.hstack([u, y[:, 2:4]]))
     ys, us = M.model_data("linear_acceleration_input", ROBOT, TS, log)
-    np.testing.assert_array_equal(us[:, 2:4], u)
+    # The torque input has the Coulomb friction compensated at the measured motor speed.
+    qd = np.vstack([np.zeros((1, 2)), np.diff(np.asarray(log.y[:, 0:2]), axis=0) / TS])
+    fc = np.asarray(ROBOT.fc) * np.tanh(qd / np.asarray(ROBOT.fc_eps))
+    np.testing.assert_allclose(us[:, 2:4], np.asarray(u) - fc, rtol=1e-12, atol=1e-9)
     # model 4's acceleration input follows the true arm acceleration (noise ~0.03 rad/s^2)
     qdd = np.asarray(log.qdda)
     err = np.sqrt(np.mean((np.asarray(us[:, 0:2]) - qdd) ** 2))

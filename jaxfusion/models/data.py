@@ -16,7 +16,7 @@ from .._checks import as_array
 from .._types import Array, Float
 from ..robot.kinematics import tcp
 from ..robot.params import TwoLinkFlexible
-from .linear_acceleration_input import acceleration_input_signal
+from .linear_acceleration_input import acceleration_input_signal, friction_compensated_torque
 
 MODEL_NAMES = ("nonlinear", "linear_dynamics", "acceleration_input", "linear_acceleration_input")
 
@@ -27,7 +27,8 @@ def model_data(name: str, robot: TwoLinkFlexible, Ts: float, record) -> tuple[Ar
     * ``nonlinear``: ``ys = (q_m^a, y_acc)``, ``us = tau_m^a``.
     * ``linear_dynamics``: ``ys = (q_m^a, y_acc)``, ``us = jerk_ref`` (needs the reference).
     * ``acceleration_input``: ``ys = q_m^a``, ``us = (tau_m^a, y_acc)``.
-    * ``linear_acceleration_input``: ``ys = q_m^a``, ``us = (qdd_a^IN, tau_m^a)``.
+    * ``linear_acceleration_input``: ``ys = q_m^a``, ``us = (qdd_a^IN, tau_m^a - F_c)`` with
+      the Coulomb friction ``F_c`` compensated at the measured motor speed.
     """
     if name not in MODEL_NAMES:
         raise ValueError(f"name must be one of {MODEL_NAMES}, got {name!r}")
@@ -45,7 +46,8 @@ def model_data(name: str, robot: TwoLinkFlexible, Ts: float, record) -> tuple[Ar
     if name == "acceleration_input":
         return y[:, 0:2], jnp.concatenate([u, y[:, 2:4]], axis=1)
     qdd_in = acceleration_input_signal(robot, Ts, y[:, 0:2], y[:, 2:4])
-    return y[:, 0:2], jnp.concatenate([qdd_in, u], axis=1)
+    tau = friction_compensated_torque(robot, Ts, y[:, 0:2], u)
+    return y[:, 0:2], jnp.concatenate([qdd_in, tau], axis=1)
 
 
 def tcp_from_states(robot: TwoLinkFlexible, states: Float[Array, "*N nx"]) -> Float[Array, "*N 2"]:
