@@ -22,6 +22,7 @@ the jerk from forward-mode autodiff through ``t -> IK(p(t))``.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import equinox as eqx
@@ -147,6 +148,25 @@ def _check_path(path: Path) -> None:
         )
 
 
+@functools.partial(jax.jit, static_argnums=5)
+def _sample(robot, pts, st, du, t, elbow_up: bool):
+    """TCP, its two derivatives, the arm reference and three derivatives at times ``t``
+    (compiled once per number of moves and samples)."""
+    deltas = pts[1:] - pts[:-1]
+
+    def p_of_t(t):
+        return pts[0] + jnp.sum(deltas * _sigma((t - st) / du)[:, None], axis=0)
+
+    def q_of_t(t):
+        return inverse_kinematics(robot, p_of_t(t), elbow_up=elbow_up)
+
+    d1 = jax.jacfwd(p_of_t)
+    q1 = jax.jacfwd(q_of_t)
+    q2 = jax.jacfwd(q1)
+    q3 = jax.jacfwd(q2)
+    return tuple(jax.vmap(fn)(t) for fn in (p_of_t, d1, jax.jacfwd(d1), q_of_t, q1, q2, q3))
+
+
 def make_trajectory(
     robot: TwoLinkFlexible, Ts: float, path: Path | None = None, elbow_up: bool = True
 ) -> Trajectory:
@@ -160,35 +180,23 @@ def make_trajectory(
 
     Raises:
         ValueError: ``Ts <= 0``, a malformed path, or a path point outside the workspace
-            (checked with a margin on a dense sampling of the path).
+            (checked on the corners and on every sample of the path).
     """
     check_positive("Ts", Ts)
     path = default_path() if path is None else path
     _check_path(path)
     starts, durs, t_end = move_schedule(path)
     pts = jnp.asarray(path.points, dtype=float)
-    deltas = pts[1:] - pts[:-1]
+    # Corners first (cheap, before any compilation); every sample is checked below.
+    try:
+        inverse_kinematics(robot, pts, elbow_up=elbow_up)
+    except ValueError as e:
+        raise ValueError(f"path is not inside the workspace: {e}") from None
     st = jnp.asarray(starts, dtype=pts.dtype)
     du = jnp.asarray(durs, dtype=pts.dtype)
-
-    def p_of_t(t):
-        return pts[0] + jnp.sum(deltas * _sigma((t - st) / du)[:, None], axis=0)
-
-    def q_of_t(t):
-        return inverse_kinematics(robot, p_of_t(t), elbow_up=elbow_up)
-
     N = int(round(t_end / Ts)) + 1
     t = jnp.arange(N, dtype=pts.dtype) * Ts
-
-    @jax.jit
-    def sample(t):
-        d1 = jax.jacfwd(p_of_t)
-        q1 = jax.jacfwd(q_of_t)
-        q2 = jax.jacfwd(q1)
-        q3 = jax.jacfwd(q2)
-        return tuple(jax.vmap(fn)(t) for fn in (p_of_t, d1, jax.jacfwd(d1), q_of_t, q1, q2, q3))
-
-    tcp, tcp_d, tcp_dd, qa, qda, qdda, qddda = sample(t)
+    tcp, tcp_d, tcp_dd, qa, qda, qdda, qddda = _sample(robot, pts, st, du, t, bool(elbow_up))
     # Reachability check on the concrete samples (raises a ValueError naming `path`).
     try:
         inverse_kinematics(robot, tcp, elbow_up=elbow_up)
