@@ -1,0 +1,270 @@
+r"""Pure building blocks of the extended Kalman filter: one prediction, one measurement update.
+
+These are shared by the EKF (:mod:`jaxfusion.filters.ekf`), the extended RTS smoother
+(:mod:`jaxfusion.filters.eks`) and the particle filter's EKF proposal (which calls
+:func:`measurement_update` once per particle under ``vmap``).  They take plain arrays and
+callables, never a model, hold no state, and are safe under ``jit``, ``vmap`` and ``grad``.
+
+Numerics (STYLE §8): Jacobians by forward-mode autodiff (one ``jacfwd`` per function, which also
+yields the function value; or the function's own ``value_and_jacobian``, see
+:func:`value_and_jacobian`), one Cholesky factor of the innovation covariance, triangular solves
+instead of inverses, the Joseph form for the posterior covariance, one symmetrisation per
+covariance produced.  Speed: per step the cost on a CPU is the number of XLA kernels, not the
+arithmetic, so the small products and factorisations below are written to fuse (see the
+notes on ``_mm`` and ``_cholesky``); measured, this roughly halves the filter's own time per
+step at nx = 8 against plain ``@`` / LAPACK.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+
+from .._types import Array, Float
+
+__all__ = ["cho_solve", "measurement_update", "predict", "process_cov", "value_and_jacobian"]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+def value_and_jacobian(
+    fn: Callable, x: Float[Array, " n"], u: Array
+) -> tuple[Float[Array, " m"], Float[Array, "m n"]]:
+    """``(fn(x, u), d fn / dx)``.
+
+    By default from a single forward-mode pass (``jax.jacfwd``, the primal value returned as its
+    auxiliary output, so ``fn`` is traced once).  Structure-aware fast path: if ``fn`` has a
+    ``value_and_jacobian(x, u) -> (value (m,), jacobian (m, n))`` attribute (a method of an
+    ``eqx.Module`` model function, say, exploiting a sparse or analytic Jacobian), it is used
+    instead.  It must agree with autodiff; gradients flow through it as through any JAX code.
+    """
+    custom = getattr(fn, "value_and_jacobian", None)
+    if custom is not None:
+        y, J = custom(x, u)
+        return jnp.asarray(y), jnp.asarray(J)
+
+    def both(x):
+        y = jnp.asarray(fn(x, u))
+        return y, y
+
+    J, y = jax.jacfwd(both, has_aux=True)(x)
+    return y, J
+
+
+def _symmetrise(P: Float[Array, "n n"]) -> Float[Array, "n n"]:
+    return 0.5 * (P + P.T)
+
+
+# ---------------------------------------------------------------------------------------
+# Small matrix products.  On the state sizes of this toolkit (nx ~ 4..8) XLA:CPU runs every
+# ``dot`` as a separate library call whose fixed cost dwarfs the arithmetic, and batched
+# (under ``vmap``) tiny dots are slow as well.  Below these sizes we write ``A @ B`` as a sum of
+# ``k`` outer products, elementwise: XLA fuses it into one loop, fast alone and batched, and it
+# never rounds float32 through TF32 on GPUs.  Its tangent uses ordinary matmuls (``custom_jvp``)
+# so that reverse mode transposes dots, not a long chain of slices, and compiles quickly.
+# ---------------------------------------------------------------------------------------
+_MM_MAX = 512  # m * k * n up to which A @ B is written elementwise (nx <= 8; measured)
+_MM_K_MAX = 16  # ... and inner dimension k up to which
+
+
+def _matmul(A, B):
+    return jnp.matmul(A, B, precision=jax.lax.Precision.HIGHEST)
+
+
+@jax.custom_jvp
+def _mm_small(A, B):
+    k = A.shape[1]
+    if B.ndim == 1:
+        out = A[:, 0] * B[0]
+        for i in range(1, k):
+            out = out + A[:, i] * B[i]
+        return out
+    out = A[:, 0:1] * B[0:1, :]
+    for i in range(1, k):
+        out = out + A[:, i : i + 1] * B[i : i + 1, :]
+    return out
+
+
+@_mm_small.defjvp
+def _mm_small_jvp(primals, tangents):
+    A, B = primals
+    dA, dB = tangents
+    return _mm_small(A, B), _matmul(dA, B) + _matmul(A, dB)
+
+
+def _mm(A: Float[Array, "m k"], B: Float[Array, "k ..."]) -> Array:
+    """``A @ B`` for a matrix ``A`` and a matrix or vector ``B`` (see the note above)."""
+    k = A.shape[1]
+    n = B.shape[1] if B.ndim == 2 else 1
+    if k == 0 or k > _MM_K_MAX or A.shape[0] * k * n > _MM_MAX:
+        return _matmul(A, B)
+    return _mm_small(A, B)
+
+
+# Cholesky factor and triangular solves: LAPACK, except for the tiny innovation covariances of
+# the usual sensors (ny <= 4), where an unrolled factorisation (the same algorithm) fuses with
+# its neighbours instead of paying a library call per step (and per run, batched).
+_UNROLL_MAX = 4
+
+
+def _cholesky(S: Float[Array, "n n"]) -> Float[Array, "n n"]:
+    """Lower Cholesky factor of a symmetric ``S`` (NaN where ``S`` is not positive definite)."""
+    n = S.shape[0]
+    if n == 0 or n > _UNROLL_MAX:
+        return jnp.linalg.cholesky(S)
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = S[j, j]
+        for k in range(j):
+            d = d - L[j][k] * L[j][k]
+        d = jnp.sqrt(d)
+        L[j][j] = d
+        for i in range(j + 1, n):
+            t = S[i, j]
+            for k in range(j):
+                t = t - L[i][k] * L[j][k]
+            L[i][j] = t / d
+    zero = jnp.zeros((), S.dtype)
+    return jnp.stack([jnp.stack([L[i][j] if j <= i else zero for j in range(n)]) for i in range(n)])
+
+
+def _solve_lower(L: Float[Array, "n n"], B: Float[Array, "n k"]) -> Float[Array, "n k"]:
+    """``L^{-1} B`` for lower-triangular ``L`` (forward substitution)."""
+    n = L.shape[0]
+    if n == 0 or n > _UNROLL_MAX:
+        return jsl.solve_triangular(L, B, lower=True)
+    rows = []
+    for i in range(n):
+        r = B[i]
+        for k in range(i):
+            r = r - L[i, k] * rows[k]
+        rows.append(r / L[i, i])
+    return jnp.stack(rows)
+
+
+def _solve_lower_T(L: Float[Array, "n n"], B: Float[Array, "n k"]) -> Float[Array, "n k"]:
+    """``L^{-T} B`` for lower-triangular ``L`` (back substitution)."""
+    n = L.shape[0]
+    if n == 0 or n > _UNROLL_MAX:
+        return jsl.solve_triangular(L, B, lower=True, trans="T")
+    rows = [None] * n
+    for i in reversed(range(n)):
+        r = B[i]
+        for k in range(i + 1, n):
+            r = r - L[k, i] * rows[k]
+        rows[i] = r / L[i, i]
+    return jnp.stack(rows)
+
+
+def cho_solve(L: Float[Array, "n n"], B: Float[Array, "n k"]) -> Float[Array, "n k"]:
+    """``S^{-1} B`` given the lower Cholesky factor ``L`` of ``S``."""
+    return _solve_lower_T(L, _solve_lower(L, B))
+
+
+def process_cov(G: Float[Array, "nx nv"] | None, Q: Float[Array, "nv nv"], q_scale=1.0):
+    """State-space process covariance ``G (q_scale Q) G^T`` (``q_scale Q`` when ``G`` is None);
+    the same as :meth:`~jaxfusion.NonlinearGaussianSSM.transition_cov`, with small products."""
+    if G is None:
+        return q_scale * Q
+    return _mm(_mm(G, q_scale * Q), G.T)
+
+
+def predict(
+    m: Float[Array, " nx"],
+    P: Float[Array, "nx nx"],
+    f: Callable,
+    u: Array,
+    Qx: Float[Array, "nx nx"],
+) -> tuple[Float[Array, " nx"], Float[Array, "nx nx"], Float[Array, "nx nx"]]:
+    r"""EKF time update of ``N(m, P)`` through ``x' = f(x, u) + w``, ``w ~ N(0, Qx)``.
+
+    .. math::
+
+        m^- = f(m, u), \qquad F = \frac{\partial f}{\partial x}\Big|_{m},
+        \qquad P^- = F P F^\top + Q_x .
+
+    Args:
+        m: mean ``(nx,)``.
+        P: covariance ``(nx, nx)``, symmetric.
+        f: transition ``f(x, u) -> (nx,)``.
+        u: input ``(nu,)`` (``nu`` may be 0).
+        Qx: state-space process covariance ``(nx, nx)`` (for a noise map ``G``,
+            ``G Q G^T``; see :meth:`~jaxfusion.NonlinearGaussianSSM.transition_cov`).
+
+    Returns:
+        ``(m_pred (nx,), P_pred (nx, nx), F (nx, nx))``; ``F`` is the Jacobian of ``f`` at ``m``
+        (the extended RTS smoother reuses it).
+    """
+    m_pred, F = value_and_jacobian(f, m, u)
+    P_pred = _symmetrise(_mm(_mm(F, P), F.T) + Qx)
+    return m_pred, P_pred, F
+
+
+def measurement_update(
+    m: Float[Array, " nx"],
+    P: Float[Array, "nx nx"],
+    y: Float[Array, " ny"],
+    h: Callable,
+    u: Array,
+    R: Float[Array, "ny ny"],
+) -> tuple[Float[Array, " nx"], Float[Array, "nx nx"], Float[Array, ""]]:
+    r"""EKF measurement update of the prior ``N(m, P)`` with ``y = h(x, u) + e``, ``e ~ N(0, R)``.
+
+    With :math:`H = \partial h / \partial x |_m`, innovation :math:`r = y - h(m, u)`,
+    :math:`S = H P H^\top + R = L L^\top` (Cholesky) and gain :math:`K = P H^\top S^{-1}`
+    (two triangular solves, no inverse):
+
+    .. math::
+
+        m^+ = m + K r, \qquad
+        P^+ = (I - K H) P (I - K H)^\top + K R K^\top \quad\text{(Joseph form, symmetrised)},
+
+    .. math::
+
+        \log p(y) = -\tfrac12 \|L^{-1} r\|^2 - \textstyle\sum_i \log L_{ii}
+                    - \tfrac{n_{obs}}{2} \log 2\pi .
+
+    Missing data: ``NaN`` entries of ``y`` are ignored exactly, component by component, with
+    static shapes (no recompilation).  For a missing component ``i`` the innovation is set to 0,
+    row ``i`` of ``H`` to 0, row and column ``i`` of ``R`` to 0 and ``R_ii = 1``; then ``S`` has
+    a unit row/column ``i``, the gain's column ``i`` is zero, the component contributes nothing
+    to the update, ``log L_ii = 0`` and only observed components count in the ``2 pi`` term.
+    With every component missing the update returns the prior and ``log_lik = 0``.
+
+    Args:
+        m: prior mean ``(nx,)``.
+        P: prior covariance ``(nx, nx)``, symmetric positive definite.
+        y: measurement ``(ny,)``; ``NaN`` marks a missing component.
+        h: measurement function ``h(x, u) -> (ny,)``.
+        u: input ``(nu,)`` (``nu`` may be 0).
+        R: measurement-noise covariance ``(ny, ny)``, symmetric positive definite.
+
+    Returns:
+        ``(m_post (nx,), P_post (nx, nx), log_lik ())``: posterior mean and covariance and
+        ``log N(y; h(m, u), H P H^T + R)`` over the observed components.
+    """
+    y_pred, H = value_and_jacobian(h, m, u)
+    observed = ~jnp.isnan(y)
+    o = observed.astype(P.dtype)
+    r = jnp.where(observed, jnp.where(observed, y, 0) - y_pred, 0)
+    H = H * o[:, None]
+    R = R * (o[:, None] * o[None, :]) + jnp.diag(1 - o)
+
+    HP = _mm(H, P)  # (ny, nx); P symmetric so (P H^T)^T
+    L = _cholesky(_symmetrise(_mm(HP, H.T) + R))  # S = H P H^T + R = L L^T
+    # One forward solve for both the gain and the whitened innovation: L^{-1} [H P | r].
+    W = _solve_lower(L, jnp.concatenate([HP, r[:, None]], axis=1))
+    Kt = _solve_lower_T(L, W[:, :-1])  # S^{-1} H P = K^T
+    z = W[:, -1]
+
+    K = Kt.T
+    m_post = m + _mm(K, r)
+    A = jnp.eye(m.shape[0], dtype=P.dtype) - _mm(K, H)
+    P_post = _symmetrise(_mm(_mm(A, P), A.T) + _mm(_mm(K, R), Kt))
+    log_lik = -0.5 * jnp.sum(z * z) - jnp.sum(jnp.log(jnp.diagonal(L)))
+    log_lik = log_lik - 0.5 * _LOG_2PI * jnp.sum(o)
+    return m_post, P_post, log_lik

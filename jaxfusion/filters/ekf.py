@@ -1,0 +1,346 @@
+r"""Extended Kalman filter: a pure step, a ``lax.scan`` driver and the online API.
+
+For ``k = 0 .. N-1`` (DESIGN §7), starting from the prior ``x_0 ~ N(m0, P0)``:
+
+1. *update* the prior ``N(m_{k|k-1}, P_{k|k-1})`` of ``x_k`` with ``y_k = h(x_k, u_k) + e_k``
+   (:func:`~jaxfusion.filters.measurement_update`), giving ``N(m_{k|k}, P_{k|k})`` and the
+   log-likelihood term ``log p(y_k | y_0..y_{k-1})``;
+2. *predict* ``x_{k+1} = f(x_k, u_k) + G(x_k) v_k``, ``v_k ~ N(0, s_k Q)``
+   (:func:`~jaxfusion.filters.predict`):
+   ``m_{k+1|k} = f(m_{k|k}, u_k)``,
+   ``P_{k+1|k} = F_k P_{k|k} F_k^T + G(m_{k|k}) (s_k Q) G(m_{k|k})^T``,
+   ``F_k = df/dx`` at ``m_{k|k}``.
+
+The same :func:`_step` serves the offline scan (:func:`ekf`) and the online, one-sample-at-a-time
+use (:func:`ekf_init` / :func:`ekf_step`).
+
+Precision: the working dtype is the model's (``m0, P0, Q, R``; a float32 model filters in
+float32 even with x64 enabled); measurements and inputs are cast to it.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._checks import as_array, check_finite, check_positive, is_concrete
+from .._types import Array, Float
+from ..ssm import FilterResult, NonlinearGaussianSSM
+from ._core import measurement_update, predict, process_cov
+
+__all__ = ["EKFState", "ekf", "ekf_init", "ekf_step"]
+
+
+class EKFState(NamedTuple):
+    """Carry of the EKF between samples (online use and the scan).
+
+    Attributes:
+        mean: ``(nx,)``, prior mean of the *next* sample, ``E[x_k | y_0..y_{k-1}]``.
+        cov: ``(nx, nx)``, its covariance.
+        log_likelihood: ``()``, ``log p(y_0..y_{k-1})`` accumulated so far.
+        step: ``()`` int32, number of samples processed (``k``).
+    """
+
+    mean: Float[Array, " nx"]
+    cov: Float[Array, "nx nx"]
+    log_likelihood: Float[Array, ""]
+    step: Array
+
+
+# ---------------------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------------------
+def _dtype(model: NonlinearGaussianSSM):
+    """Working floating dtype: that of the model's arrays (default float if they are ints)."""
+    return jnp.result_type(float, model.m0, model.P0, model.Q, model.R)
+
+
+def _check_output_shapes(model: NonlinearGaussianSSM, x, u) -> None:
+    """Trace-time check that ``f``, ``h`` and ``G`` return the shapes the model declares."""
+    nx, ny, nv = model.nx, model.ny, model.nv
+    fs = jax.eval_shape(model.f, x, u)
+    if getattr(fs, "shape", None) != (nx,):
+        raise ValueError(f"f must return shape ({nx},), got {getattr(fs, 'shape', fs)}")
+    hs = jax.eval_shape(model.h, x, u)
+    if getattr(hs, "shape", None) != (ny,):
+        raise ValueError(
+            f"h must return shape ({ny},) (ny = R.shape[0]), got {getattr(hs, 'shape', hs)}"
+        )
+    if model.G is not None:
+        gs = jax.eval_shape(model.G, x)
+        if getattr(gs, "shape", None) != (nx, nv):
+            raise ValueError(f"G must return shape ({nx}, {nv}), got {getattr(gs, 'shape', gs)}")
+
+
+def _check_Rs(Rs, N: int, ny: int):
+    Rs = as_array("Rs", Rs, shape=(N, ny, ny))
+    if not is_concrete(Rs) or Rs.size == 0:
+        return Rs
+    A = np.asarray(Rs, dtype=np.float64)
+    if not np.all(np.isfinite(A)):
+        raise ValueError("Rs must not contain NaN or inf")
+    scale = np.maximum(np.abs(A).max(axis=(1, 2)), np.finfo(np.float64).tiny)
+    tol = 1e-5 if Rs.dtype == jnp.float32 else 1e-8
+    asym = np.abs(A - np.swapaxes(A, 1, 2)).max(axis=(1, 2))
+    bad = np.flatnonzero(asym > tol * scale)
+    if bad.size:
+        raise ValueError(f"Rs[{bad[0]}] must be symmetric, shape ({ny}, {ny})")
+    lam = np.linalg.eigvalsh(A).min(axis=1)
+    bad = np.flatnonzero(lam <= 0)
+    if bad.size:
+        raise ValueError(
+            f"Rs[{bad[0]}] must be positive definite (min eigenvalue {lam[bad[0]]:.3g})"
+        )
+    return Rs
+
+
+def _prepare(model, ys, us, q_scale, Rs, *, min_len: int = 1):
+    """Validate the public inputs before tracing; return them as arrays of the working dtype.
+
+    Raises ``ValueError`` naming the offending argument.  Value checks (NaN, signs,
+    definiteness) run only on concrete arrays; under ``jit``/``vmap``/``grad`` only shapes are
+    checked.
+    """
+    if not isinstance(model, NonlinearGaussianSSM):
+        raise ValueError(f"model must be a NonlinearGaussianSSM, got {type(model).__name__}")
+    model.check()
+    dtype = _dtype(model)
+    ny = model.ny
+    ys = as_array("ys", ys, shape=(None, ny))
+    N = ys.shape[0]
+    if N < min_len:
+        raise ValueError(f"ys must have at least {min_len} sample(s) (N >= {min_len}), got N={N}")
+    if is_concrete(ys) and np.any(np.isinf(np.asarray(ys))):
+        raise ValueError("ys must not contain inf (use NaN for missing measurements)")
+    ys = ys.astype(dtype)
+    if us is not None:
+        us = as_array("us", us, ndim=2)
+        if us.shape[0] != N:
+            raise ValueError(f"us must have shape ({N}, nu) to match ys, got {tuple(us.shape)}")
+        check_finite("us", us)
+        if jnp.issubdtype(us.dtype, jnp.floating):
+            us = us.astype(dtype)
+    if q_scale is not None:
+        q_scale = as_array("q_scale", q_scale, shape=(N,))
+        check_positive("q_scale", q_scale, strict=False)
+        q_scale = q_scale.astype(dtype)
+    if Rs is not None:
+        Rs = _check_Rs(Rs, N, ny).astype(dtype)
+    return model, ys, us, q_scale, Rs
+
+
+# ---------------------------------------------------------------------------------------
+# The step
+# ---------------------------------------------------------------------------------------
+def _step(model: NonlinearGaussianSSM, state: EKFState, inputs, return_jacobian: bool = False):
+    """One EKF step: update the prior of ``x_k`` with ``y_k``, then predict ``x_{k+1}``.
+
+    Args:
+        model: the model, its arrays already in the working dtype.
+        state: :class:`EKFState` holding the prior of ``x_k``.
+        inputs: ``(y_k (ny,), u_k (nu,) | None, q_scale_k () | None, R_k (ny, ny) | None)``.
+        return_jacobian: also output ``F_k`` (for the smoother).
+
+    Returns:
+        ``(new_state, (m_{k|k}, P_{k|k}, m_{k|k-1}, P_{k|k-1}[, F_k]))``.
+    """
+    y, u, q_scale, R = inputs
+    dtype = state.mean.dtype
+    if u is None:
+        u = jnp.zeros((0,), dtype)
+    R = model.R if R is None else R
+    m_f, P_f, ll = measurement_update(state.mean, state.cov, y, model.h, u, R)
+    Gx = None if model.G is None else model.noise_map(m_f)
+    Qx = process_cov(Gx, model.Q, 1.0 if q_scale is None else q_scale)  # transition_cov(m_f)
+    m_p, P_p, F = predict(m_f, P_f, model.f, u, Qx)
+    new = EKFState(
+        m_p.astype(dtype),
+        P_p.astype(dtype),
+        state.log_likelihood + ll.astype(dtype),
+        state.step + 1,
+    )
+    out = (m_f.astype(dtype), P_f.astype(dtype), state.mean, state.cov)
+    if return_jacobian:
+        out = out + (F.astype(dtype),)
+    return new, out
+
+
+def _init(model: NonlinearGaussianSSM) -> EKFState:
+    dtype = model.m0.dtype
+    return EKFState(model.m0, model.P0, jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
+
+
+def _forward(model, ys, us, q_scale, Rs, return_jacobian: bool = False):
+    """Run the EKF scan (traced). Returns ``(FilterResult, Fs or None)``."""
+    model = model.astype(_dtype(model))
+    N = ys.shape[0]
+    u0 = jnp.zeros((0,), model.m0.dtype) if us is None else us[0]
+    _check_output_shapes(model, model.m0, u0)
+
+    def step(state, inputs):
+        return _step(model, state, inputs, return_jacobian)
+
+    final, outs = jax.lax.scan(step, _init(model), (ys, us, q_scale, Rs), length=N)
+    fr = FilterResult(outs[0], outs[1], outs[2], outs[3], final.log_likelihood)
+    return fr, (outs[4] if return_jacobian else None)
+
+
+@eqx.filter_jit
+def _ekf_jit(model, ys, us, q_scale, Rs) -> FilterResult:
+    return _forward(model, ys, us, q_scale, Rs)[0]
+
+
+# ---------------------------------------------------------------------------------------
+# Public API
+# ---------------------------------------------------------------------------------------
+def ekf(
+    model: NonlinearGaussianSSM,
+    ys: Float[Array, "N ny"],
+    us: Float[Array, "N nu"] | None = None,
+    *,
+    q_scale: Float[Array, " N"] | None = None,
+    Rs: Float[Array, "N ny ny"] | None = None,
+) -> FilterResult:
+    r"""Extended Kalman filter over ``N`` samples.
+
+    For ``k = 0 .. N-1``: update the prior of ``x_k`` with ``y_k`` (measurement
+    ``h(x_k, u_k)``), then predict ``x_{k+1} = f(x_k, u_k)`` with covariance
+    ``F_k P_{k|k} F_k^T + G(m_{k|k}) (q_scale_k Q) G(m_{k|k})^T``.  ``m0, P0`` are the prior of
+    ``x_0``.  The log-likelihood is the prediction-error decomposition
+    :math:`\log p(y_{0:N-1}) = \sum_k \log \mathcal N(y_k; h(m_{k|k-1}), S_k)` (exact for a
+    linear Gaussian model), over the observed components only.
+
+    Args:
+        model: :class:`~jaxfusion.NonlinearGaussianSSM`.
+        ys: measurements ``(N, ny)``, ``N >= 1``; ``NaN`` entries are missing measurements
+            (ignored component by component; a fully missing row is a pure prediction).
+        us: inputs ``(N, nu)`` or ``None`` (then ``f`` and ``h`` get a ``(0,)`` array).
+        q_scale: optional ``(N,)`` nonnegative factors, ``Q_k = q_scale_k Q``.
+        Rs: optional ``(N, ny, ny)`` time-varying measurement covariances (replace ``R``).
+
+    Returns:
+        :class:`~jaxfusion.FilterResult` with ``filtered_means (N, nx)``, ``filtered_covs
+        (N, nx, nx)``, ``predicted_means (N, nx)`` / ``predicted_covs (N, nx, nx)`` (the prior
+        of ``x_k``; ``m0, P0`` at ``k = 0``) and the scalar ``log_likelihood``.
+
+    Raises:
+        ValueError: naming the argument, for wrong shapes, NaN in ``us``, negative
+            ``q_scale``, non-symmetric or non-positive-definite ``Q``, ``R``, ``P0``, ``Rs``.
+
+    Jitted internally (``eqx.filter_jit``) and safe under ``jit``, ``vmap`` and ``grad``.
+    """
+    model, ys, us, q_scale, Rs = _prepare(model, ys, us, q_scale, Rs)
+    return _ekf_jit(model, ys, us, q_scale, Rs)
+
+
+def ekf_init(model: NonlinearGaussianSSM) -> EKFState:
+    """Initial online state: the prior ``N(m0, P0)`` of ``x_0``, zero log-likelihood, step 0.
+
+    Validates the model (``ValueError`` naming ``Q``, ``R`` or ``P0``).  Arrays are in the
+    model's working dtype.
+    """
+    if not isinstance(model, NonlinearGaussianSSM):
+        raise ValueError(f"model must be a NonlinearGaussianSSM, got {type(model).__name__}")
+    model.check()
+    return _init(model.astype(_dtype(model)))
+
+
+def _ekf_step_impl(model, state, y, u, q_scale, R):
+    model = model.astype(_dtype(model))
+    dtype = model.m0.dtype
+    ny = model.ny
+    y = jnp.asarray(y)
+    if y.shape != (ny,):
+        raise ValueError(f"y must have shape ({ny},), got {tuple(y.shape)}")
+    if u is not None:
+        u = jnp.asarray(u)
+        if u.ndim != 1:
+            raise ValueError(f"u must have shape (nu,), got {tuple(u.shape)}")
+        if jnp.issubdtype(u.dtype, jnp.floating):
+            u = u.astype(dtype)
+    if q_scale is not None:
+        q_scale = jnp.asarray(q_scale, dtype)
+        if q_scale.shape != ():
+            raise ValueError(f"q_scale must be a scalar, got shape {tuple(q_scale.shape)}")
+    if R is not None:
+        R = jnp.asarray(R, dtype)
+        if R.shape != (ny, ny):
+            raise ValueError(f"R must have shape ({ny}, {ny}), got {tuple(R.shape)}")
+    _check_output_shapes(model, model.m0, jnp.zeros((0,), dtype) if u is None else u)
+    state = EKFState(
+        jnp.asarray(state.mean, dtype),
+        jnp.asarray(state.cov, dtype),
+        jnp.asarray(state.log_likelihood, dtype),
+        jnp.asarray(state.step, jnp.int32),
+    )
+    new, (m_f, P_f, _, _) = _step(model, state, (y.astype(dtype), u, q_scale, R))
+    return new, m_f, P_f
+
+
+class _ArrayLeaf:
+    """Placeholder for a traced array leaf in the static key of :func:`ekf_step`."""
+
+    __slots__ = ()
+
+
+_ARRAY = _ArrayLeaf()
+
+
+@partial(jax.jit, static_argnums=0)
+def _ekf_step_jit(static, arrays, state, y, u, q_scale, R):
+    treedef, static_leaves = static
+    it = iter(arrays)
+    leaves = [next(it) if leaf is _ARRAY else leaf for leaf in static_leaves]
+    model = jax.tree_util.tree_unflatten(treedef, leaves)
+    return _ekf_step_impl(model, state, y, u, q_scale, R)
+
+
+_ekf_step_filter_jit = eqx.filter_jit(_ekf_step_impl)
+
+
+def ekf_step(
+    model: NonlinearGaussianSSM,
+    state: EKFState,
+    y: Float[Array, " ny"],
+    u: Float[Array, " nu"] | None = None,
+    *,
+    q_scale: Float[Array, ""] | None = None,
+    R: Float[Array, "ny ny"] | None = None,
+) -> tuple[EKFState, Float[Array, " nx"], Float[Array, "nx nx"]]:
+    """One online EKF step (jitted; the same step function :func:`ekf` scans).
+
+    Updates the prior in ``state`` with ``y`` (``NaN`` = missing component), then predicts the
+    next sample.  Accepts NumPy or JAX arrays (outputs are JAX arrays; ``np.asarray`` them).
+    Compiled once per model structure, dtypes and shapes, like ``eqx.filter_jit`` (array leaves
+    of the model are traced, everything else is static), so repeated calls with new values
+    (new ``y``, ``u``, ``state``, or new array values in the model) do not retrace.  The
+    dispatch is a plain ``jax.jit`` keyed on the model's tree structure and non-array leaves,
+    which costs a few microseconds of Python per call rather than a full ``eqx.filter_jit``
+    partition.
+
+    Args:
+        model: :class:`~jaxfusion.NonlinearGaussianSSM` (not re-validated here; see
+            :func:`ekf_init`).
+        state: :class:`EKFState` from :func:`ekf_init` or the previous call.
+        y: measurement ``(ny,)``.
+        u: input ``(nu,)`` or ``None``.
+        q_scale: optional scalar factor on ``Q`` for this step.
+        R: optional ``(ny, ny)`` measurement covariance for this step.
+
+    Returns:
+        ``(new_state, filtered_mean (nx,), filtered_cov (nx, nx))``; ``new_state`` holds the
+        prior of the next sample and the accumulated log-likelihood.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(model)
+    arrays = [leaf for leaf in leaves if eqx.is_array(leaf)]
+    static = (treedef, tuple(_ARRAY if eqx.is_array(leaf) else leaf for leaf in leaves))
+    try:
+        hash(static)
+    except TypeError:  # an unhashable non-array leaf: let equinox handle it
+        return _ekf_step_filter_jit(model, state, y, u, q_scale, R)
+    return _ekf_step_jit(static, arrays, state, y, u, q_scale, R)

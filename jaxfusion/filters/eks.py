@@ -1,0 +1,103 @@
+r"""Extended Rauch–Tung–Striebel smoother: a forward EKF, then a backward ``lax.scan``.
+
+With the forward pass giving ``N(m_{k|k}, P_{k|k})``, the predictions
+``N(m_{k+1|k}, P_{k+1|k})`` and ``F_k = df/dx`` at ``m_{k|k}`` (kept from the forward pass, not
+recomputed), the backward recursion for ``k = N-2 .. 0`` is
+
+.. math::
+
+    J_k &= P_{k|k} F_k^\top P_{k+1|k}^{-1}
+          \quad\text{(Cholesky solve, no inverse)}, \\
+    m^s_k &= m_{k|k} + J_k (m^s_{k+1} - m_{k+1|k}), \\
+    P^s_k &= (I - J_k F_k) P_{k|k} (I - J_k F_k)^\top + J_k (Q_{x,k} + P^s_{k+1}) J_k^\top, \\
+    \operatorname{Cov}(x_{k+1}, x_k \mid y_{0:N-1}) &= P^s_{k+1} J_k^\top ,
+
+with :math:`Q_{x,k} = G(m_{k|k}) (s_k Q) G(m_{k|k})^\top`.  The covariance recursion is the
+usual :math:`P_{k|k} + J_k (P^s_{k+1} - P_{k+1|k}) J_k^\top` rewritten (using
+:math:`P_{k+1|k} = F_k P_{k|k} F_k^\top + Q_{x,k}`) as a sum of positive semidefinite terms, so
+it cannot lose definiteness to cancellation in float32.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .._types import Array, Float
+from ..ssm import NonlinearGaussianSSM, SmootherResult
+from ._core import _cholesky, _mm, _symmetrise, cho_solve, process_cov
+from .ekf import _dtype, _forward, _prepare
+
+__all__ = ["eks"]
+
+
+def _backward_step(model: NonlinearGaussianSSM, carry, inputs):
+    """One RTS step from ``(m^s_{k+1}, P^s_{k+1})`` to ``(m^s_k, P^s_k)`` and the cross-cov."""
+    ms_next, Ps_next = carry
+    m_f, P_f, m_pn, P_pn, F, q_scale = inputs
+    Gx = None if model.G is None else model.noise_map(m_f)
+    Qx = process_cov(Gx, model.Q, 1.0 if q_scale is None else q_scale)
+    Jt = cho_solve(_cholesky(P_pn), _mm(F, P_f))  # J_k^T = P_{k+1|k}^{-1} F_k P_{k|k}
+    J = Jt.T
+    m_s = m_f + _mm(J, ms_next - m_pn)
+    A = jnp.eye(m_f.shape[0], dtype=P_f.dtype) - _mm(J, F)
+    P_s = _symmetrise(_mm(_mm(A, P_f), A.T) + _mm(_mm(J, Qx + Ps_next), Jt))
+    cross = _mm(Ps_next, Jt)  # Cov(x_{k+1}, x_k | all y)
+    return (m_s, P_s), (m_s, P_s, cross)
+
+
+@eqx.filter_jit
+def _eks_jit(model, ys, us, q_scale, Rs) -> SmootherResult:
+    model = model.astype(_dtype(model))
+    fr, Fs = _forward(model, ys, us, q_scale, Rs, return_jacobian=True)
+    xs = (
+        fr.filtered_means[:-1],
+        fr.filtered_covs[:-1],
+        fr.predicted_means[1:],
+        fr.predicted_covs[1:],
+        Fs[:-1],
+        None if q_scale is None else q_scale[:-1],
+    )
+    last = (fr.filtered_means[-1], fr.filtered_covs[-1])
+
+    def step(carry, inputs):
+        return _backward_step(model, carry, inputs)
+
+    _, (ms, Ps, cross) = jax.lax.scan(step, last, xs, reverse=True)
+    ms = jnp.concatenate([ms, last[0][None]], axis=0)
+    Ps = jnp.concatenate([Ps, last[1][None]], axis=0)
+    return SmootherResult(ms, Ps, cross, fr.log_likelihood, fr)
+
+
+def eks(
+    model: NonlinearGaussianSSM,
+    ys: Float[Array, "N ny"],
+    us: Float[Array, "N nu"] | None = None,
+    *,
+    q_scale: Float[Array, " N"] | None = None,
+    Rs: Float[Array, "N ny ny"] | None = None,
+) -> SmootherResult:
+    """Extended RTS smoother (forward :func:`~jaxfusion.filters.ekf`, backward RTS pass).
+
+    Args:
+        model: :class:`~jaxfusion.NonlinearGaussianSSM`.
+        ys: measurements ``(N, ny)``, ``N >= 2``; ``NaN`` entries are missing.
+        us: inputs ``(N, nu)`` or ``None``.
+        q_scale: optional ``(N,)`` nonnegative factors, ``Q_k = q_scale_k Q``.
+        Rs: optional ``(N, ny, ny)`` time-varying measurement covariances.
+
+    Returns:
+        :class:`~jaxfusion.SmootherResult`: ``smoothed_means (N, nx)``, ``smoothed_covs
+        (N, nx, nx)``, ``smoothed_cross_covs (N-1, nx, nx)`` (entry ``k`` is
+        ``Cov(x_{k+1}, x_k | all y) = P^s_{k+1} J_k^T``), the forward filter's
+        ``log_likelihood`` and the forward :class:`~jaxfusion.FilterResult` in ``.filter``.
+
+    Raises:
+        ValueError: as :func:`~jaxfusion.filters.ekf`, and for ``N < 2``.
+
+    The one-step predicted covariances must be positive definite (they are whenever ``Q`` is,
+    or ``F_k`` is nonsingular).  Jitted internally; safe under ``jit``, ``vmap`` and ``grad``.
+    """
+    model, ys, us, q_scale, Rs = _prepare(model, ys, us, q_scale, Rs, min_len=2)
+    return _eks_jit(model, ys, us, q_scale, Rs)
