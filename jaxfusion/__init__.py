@@ -19,6 +19,7 @@ from . import sim as sim
 from . import tuning as tuning
 from .filters import ekf as ekf
 from .filters import eks as eks
+from .filters import particle_filter as particle_filter
 from .ssm import FilterResult as FilterResult
 from .ssm import NonlinearGaussianSSM as NonlinearGaussianSSM
 from .ssm import SmootherResult as SmootherResult

@@ -2,17 +2,39 @@
 
 - :func:`ekf`, :func:`eks`: extended Kalman filter and extended RTS smoother (offline, scan).
 - :func:`ekf_init`, :func:`ekf_step`, :class:`EKFState`: the same EKF step, one sample at a time.
+- :func:`ekf_online`, :class:`OnlineEKF`: that step compiled ahead of time, model frozen in
+  (lowest latency in a robot loop).
 - :func:`measurement_update`, :func:`predict`: the pure building blocks (also used by the
   particle filter's EKF proposal).
+- :func:`particle_filter`, :func:`pf_init`, :func:`pf_step`: particle filter with an EKF or
+  bootstrap proposal; :func:`systematic`, :func:`stratified`, :func:`multinomial` resampling.
+- :func:`place_poles`, :func:`design_observer`, :func:`linear_observer`,
+  :func:`observer_init`, :func:`observer_step`: the linear pole-placement observer (OBS6).
 """
 
 from ._core import measurement_update as measurement_update
 from ._core import predict as predict
 from .ekf import EKFState as EKFState
+from .ekf import OnlineEKF as OnlineEKF
 from .ekf import ekf as ekf
 from .ekf import ekf_init as ekf_init
+from .ekf import ekf_online as ekf_online
 from .ekf import ekf_step as ekf_step
 from .eks import eks as eks
-
-# Particle filter (filters/particle.py) and linear observer (filters/linear_observer.py)
-# exports are added below by their authors.
+from .linear_observer import LinearObserver as LinearObserver
+from .linear_observer import ObserverState as ObserverState
+from .linear_observer import default_poles as default_poles
+from .linear_observer import design_observer as design_observer
+from .linear_observer import linear_observer as linear_observer
+from .linear_observer import linear_observer_from_model as linear_observer_from_model
+from .linear_observer import observer_init as observer_init
+from .linear_observer import observer_step as observer_step
+from .linear_observer import place_poles as place_poles
+from .particle import ParticleFilterResult as ParticleFilterResult
+from .particle import ParticleFilterState as ParticleFilterState
+from .particle import particle_filter as particle_filter
+from .particle import pf_init as pf_init
+from .particle import pf_step as pf_step
+from .resampling import multinomial as multinomial
+from .resampling import stratified as stratified
+from .resampling import systematic as systematic

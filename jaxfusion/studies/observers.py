@@ -94,7 +94,7 @@ def run_observer(spec: ObserverSpec, robot, Ts, record, bias: bool, qa0, key=Non
     if spec.estimator == "linear":
         from ..filters import linear_observer, linear_observer_from_model
 
-        obs = linear_observer_from_model(model, Ts)
+        obs = linear_observer_from_model(model, us.shape[1], Ts=Ts)
         return linear_observer(obs, ys, us)
     raise ValueError(f"unknown estimator {spec.estimator!r}")
 
@@ -117,7 +117,7 @@ def online_timing(spec: ObserverSpec, robot, Ts, record, bias, qa0, opts=None, r
     elif spec.estimator == "linear":
         from ..filters import linear_observer_from_model, observer_init, observer_step
 
-        obs = linear_observer_from_model(model, Ts)
+        obs = linear_observer_from_model(model, us.shape[1], Ts=Ts)
         state = observer_init(obs)
         step = lambda s, y, u: observer_step(obs, s, y, u)
     else:
@@ -161,24 +161,24 @@ def observer_study(
     it = tqdm(jobs, desc=f"observers {sc.name}", disable=not progress)
     for spec, bias in it:
         it.set_postfix_str(f"{spec.name} bias={bias}")
-        xs = run_observer(spec, sc.nominal, sc.Ts, log, bias, qa0, jax.random.PRNGKey(seed), opts)
+        try:
+            xs = run_observer(
+                spec, sc.nominal, sc.Ts, log, bias, qa0, jax.random.PRNGKey(seed), opts
+            )
+        except ValueError as e:
+            if "not observable" not in str(e):
+                raise
+            # e.g. OBS6 with bias states: a constant motor-angle bias cannot be told apart
+            # from a shift of both angles in the linear model 4 (no gravity term), so no
+            # observer gain exists; reported, not hidden.
+            rows.append(_row(spec, bias, None, None, None, sc.Ts, note="not observable"))
+            continue
         p = tcp_from_states(sc.nominal, xs)
         e, rmse, emax = _errors(p, log.tcp, log.eval_mask)
         us = None
         if timing:
             us = online_timing(spec, sc.nominal, sc.Ts, log, bias, qa0, opts)
-        rows.append(
-            {
-                "observer": spec.name,
-                "label": spec.label,
-                "bias": bool(bias),
-                "rmse_mm": rmse,
-                "max_mm": emax,
-                "us_per_step": us,
-                "realtime_factor": None if us is None else 1e6 * sc.Ts / us,
-                "finite": bool(np.all(np.isfinite(np.asarray(xs)))),
-            }
-        )
+        rows.append(_row(spec, bias, rmse, emax, us, sc.Ts, finite=np.all(np.isfinite(xs))))
         curves[(spec.name, bias)] = (np.asarray(p), e)
     result = {
         "scenario": sc.name,
@@ -191,6 +191,20 @@ def observer_study(
     if out is not None:
         result["files"] = _write(result, out, log, traj, base_p, base_e, curves)
     return result
+
+
+def _row(spec, bias, rmse, emax, us, Ts, finite=True, note=""):
+    return {
+        "observer": spec.name,
+        "label": spec.label,
+        "bias": bool(bias),
+        "rmse_mm": rmse,
+        "max_mm": emax,
+        "us_per_step": us,
+        "realtime_factor": None if us is None else 1e6 * Ts / us,
+        "finite": bool(finite),
+        "note": note,
+    }
 
 
 def format_table(result) -> str:
@@ -208,6 +222,12 @@ def format_table(result) -> str:
         f"{b['max_mm']:.3f} | – | – |"
     )
     for r in result["rows"]:
+        if r["rmse_mm"] is None:
+            lines.append(
+                f"| {r['observer']} | {r['label']} | {'yes' if r['bias'] else 'no'} | "
+                f"{r['note']} | – | – | – |"
+            )
+            continue
         us = "offline" if r["us_per_step"] is None else f"{r['us_per_step']:.1f}"
         rt = "–" if r["realtime_factor"] is None else f"{r['realtime_factor']:.1f}"
         lines.append(

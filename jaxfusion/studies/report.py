@@ -20,7 +20,7 @@ def _rel(out, path):
 def _observer_discussion(results) -> list[str]:
     lines = []
     for r in results:
-        rows = r["rows"]
+        rows = [x for x in r["rows"] if x["rmse_mm"] is not None]
         base = r["baseline"]["rmse_mm"]
         best = min(rows, key=lambda x: x["rmse_mm"])
         lines.append(

@@ -1,0 +1,138 @@
+r"""Resampling schemes for particle filters: ancestor indices from log-weights.
+
+Each scheme draws ``n`` ancestor indices :math:`a_1..a_n` from the normalised weights
+:math:`W_i = e^{\ell_i} / \sum_j e^{\ell_j}` of ``N`` particles so that every particle is
+chosen, in expectation, :math:`n W_i` times (all three are unbiased):
+
+* ``multinomial``: :math:`n` independent draws, :math:`a_j = F^{-1}(U_j)`, :math:`U_j \sim U[0,1)`;
+* ``stratified``: one uniform per stratum, :math:`U_j = (j + V_j)/n`, :math:`V_j \sim U[0,1)`;
+* ``systematic``: one uniform for all, :math:`U_j = (j + V)/n`, :math:`V \sim U[0,1)`;
+
+where :math:`F^{-1}(u) = \min\{i : \sum_{l \le i} W_l > u\}` is found with ``searchsorted`` on the
+cumulative weights, :math:`O(n \log N)`.  Particles of zero weight are never chosen.  Stratified
+and systematic resampling have lower variance than multinomial (systematic the lowest in
+practice, so particle filters default to it).
+
+The weights are normalised in log space (``logsumexp``).  If every log-weight is ``-inf`` or
+``NaN`` (all weights underflowed) the schemes fall back to uniform weights instead of
+producing ``NaN``; ``NaN`` log-weights are treated as ``-inf``.
+
+All functions are pure, take an explicit PRNG key, and work under ``jit`` and ``vmap``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from .._types import Array, Float, PRNGKeyArray
+
+__all__ = ["multinomial", "normalise_log_weights", "stratified", "systematic", "SCHEMES"]
+
+
+def normalise_log_weights(
+    log_weights: Float[Array, " N"],
+) -> tuple[Float[Array, " N"], Float[Array, ""]]:
+    r"""Normalised log-weights :math:`\ell_i - \log\sum_j e^{\ell_j}` and the normaliser.
+
+    ``NaN`` entries count as ``-inf``.  When every entry is ``-inf`` the normaliser is ``-inf``
+    and the returned log-weights are uniform, :math:`-\log N` (so downstream code stays finite;
+    the caller decides what the ``-inf`` normaliser means).
+
+    Args:
+        log_weights: unnormalised log-weights ``(N,)``.
+
+    Returns:
+        ``(log_W (N,), log_sum ())`` with ``logsumexp(log_W) == 0``.
+    """
+    lw = jnp.where(jnp.isnan(log_weights), -jnp.inf, log_weights)
+    top = jnp.max(lw)
+    dead = ~jnp.isfinite(top)  # all -inf (top == -inf); +inf weights are not produced here
+    top_safe = jnp.where(dead, 0.0, top)
+    shifted = lw - top_safe  # <= 0, the largest is 0
+    log_rest = jnp.log(jnp.sum(jnp.exp(shifted)))  # in [0, log N]
+    n = lw.shape[0]
+    uniform = jnp.full_like(lw, -jnp.log(jnp.asarray(n, dtype=lw.dtype)))
+    # (lw - top) - log_rest, not lw - (top + log_rest): the latter loses log_rest to rounding
+    # when |top| is huge (e.g. -1e60 after an outlier)
+    log_W = jnp.where(dead, uniform, shifted - log_rest)
+    return log_W, jnp.where(dead, -jnp.inf, top_safe + log_rest)
+
+
+def _inverse_cdf(log_weights: Float[Array, " N"], u: Float[Array, " n"]) -> Array:
+    """Indices ``min{i : cumsum(W)_i > u_j}`` for sorted or unsorted ``u`` in ``[0, 1)``."""
+    log_W, _ = normalise_log_weights(log_weights)
+    cdf = jnp.cumsum(jnp.exp(log_W))
+    # Guard against rounding: the last entry is exactly 1, so every u < 1 finds an index.
+    cdf = cdf.at[-1].set(1.0)
+    idx = jnp.searchsorted(cdf, u, side="right")
+    return jnp.minimum(idx, log_W.shape[0] - 1).astype(jnp.int32)
+
+
+def _check_n(n) -> int:
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive integer (number of draws), got {n!r}")
+    return n
+
+
+def systematic(key: PRNGKeyArray, log_weights: Float[Array, " N"], n: int) -> Array:
+    r"""Systematic resampling: :math:`U_j = (j + V)/n`, one :math:`V \sim U[0, 1)`.
+
+    Args:
+        key: PRNG key.
+        log_weights: unnormalised log-weights ``(N,)``.
+        n: number of ancestors to draw (static Python int).
+
+    Returns:
+        ancestor indices ``(n,)``, ``int32``, sorted ascending.
+    """
+    n = _check_n(n)
+    dtype = jnp.result_type(log_weights, float)
+    v = jax.random.uniform(key, (), dtype=dtype)
+    u = (jnp.arange(n, dtype=dtype) + v) / n
+    return _inverse_cdf(log_weights, u)
+
+
+def stratified(key: PRNGKeyArray, log_weights: Float[Array, " N"], n: int) -> Array:
+    r"""Stratified resampling: :math:`U_j = (j + V_j)/n`, independent :math:`V_j \sim U[0, 1)`.
+
+    Args:
+        key: PRNG key.
+        log_weights: unnormalised log-weights ``(N,)``.
+        n: number of ancestors to draw (static Python int).
+
+    Returns:
+        ancestor indices ``(n,)``, ``int32``, sorted ascending.
+    """
+    n = _check_n(n)
+    dtype = jnp.result_type(log_weights, float)
+    v = jax.random.uniform(key, (n,), dtype=dtype)
+    u = (jnp.arange(n, dtype=dtype) + v) / n
+    return _inverse_cdf(log_weights, u)
+
+
+def multinomial(key: PRNGKeyArray, log_weights: Float[Array, " N"], n: int) -> Array:
+    r"""Multinomial resampling: ``n`` independent draws :math:`a_j \sim \mathrm{Cat}(W)`.
+
+    Args:
+        key: PRNG key.
+        log_weights: unnormalised log-weights ``(N,)``.
+        n: number of ancestors to draw (static Python int).
+
+    Returns:
+        ancestor indices ``(n,)``, ``int32`` (in draw order, not sorted).
+    """
+    n = _check_n(n)
+    dtype = jnp.result_type(log_weights, float)
+    u = jax.random.uniform(key, (n,), dtype=dtype)
+    return _inverse_cdf(log_weights, u)
+
+
+SCHEMES: dict[str, Callable] = {
+    "systematic": systematic,
+    "stratified": stratified,
+    "multinomial": multinomial,
+}
+"""Resampling schemes by name (the ``resampling=`` argument of the particle filter)."""

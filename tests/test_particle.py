@@ -1,0 +1,345 @@
+"""Particle filter and resampling: moments at fixed keys against the exact Kalman filter.
+
+Tolerances are stated with each check.  Monte Carlo checks use fixed keys, so they are
+deterministic; the thresholds are several standard errors wide so that a correct
+implementation passes for any key, while a biased weight, a missing term in the EKF proposal's
+weight or a wrong likelihood recursion moves the estimates by many standard errors.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxfusion as jf
+from jaxfusion.filters import ekf
+from jaxfusion.filters import resampling as rs
+from jaxfusion.filters.particle import (
+    LOG_LIKELIHOOD_FLOOR,
+    ParticleFilterResult,
+    _noise_factor,
+    _psd_factor,
+    particle_filter,
+    pf_init,
+    pf_step,
+)
+
+F = np.array([[1.0, 0.1], [-0.2, 0.9]])
+H = np.array([[1.0, 0.5]])
+Q = 0.05 * np.eye(2)
+R = np.array([[0.01]])
+N_STEPS = 20
+N_KEYS = 32
+
+
+def _linear_model(Q=Q, G=None):
+    Fj, Hj = jnp.asarray(F), jnp.asarray(H)
+    return jf.NonlinearGaussianSSM(
+        lambda x, u: Fj @ x, lambda x, u: Hj @ x, Q, R, np.zeros(2), np.eye(2), G=G
+    )
+
+
+def _simulate(GQG, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=2)
+    ys = []
+    for _ in range(N_STEPS):
+        ys.append(H @ x + rng.normal(size=1) * np.sqrt(R[0, 0]))
+        x = F @ x + rng.multivariate_normal(np.zeros(2), GQG)
+    ys = np.array(ys)
+    ys[7] = np.nan  # one missing measurement
+    return ys
+
+
+def _kalman(ys, GQG):
+    """Independent NumPy Kalman filter: filtered means/covs and the exact log-likelihood."""
+    m, P = np.zeros(2), np.eye(2)
+    ll, ms, Ps = 0.0, [], []
+    for y in ys:
+        if not np.any(np.isnan(y)):
+            S = H @ P @ H.T + R
+            K = P @ H.T @ np.linalg.inv(S)
+            r = y - H @ m
+            ll += -0.5 * (r @ np.linalg.solve(S, r) + np.log(np.linalg.det(2 * np.pi * S)))
+            m = m + K @ r
+            P = P - K @ S @ K.T
+        ms.append(m)
+        Ps.append(P)
+        m, P = F @ m, F @ P @ F.T + GQG
+    return np.array(ms), np.array(Ps), ll
+
+
+YS = _simulate(Q)
+KF_MEANS, KF_COVS, KF_LL = _kalman(YS, Q)
+# One model object for the whole module: its callables are static in the jit cache key, so
+# reusing it lets tests share compiled filters.
+MODEL = _linear_model()
+KEYS = jax.random.split(jax.random.key(42), N_KEYS)
+
+
+def _run_keys(model, ys, n, proposal, n_keys=N_KEYS, **kw):
+    run = jax.vmap(lambda k: particle_filter(model, ys, None, k, n, proposal=proposal, **kw))
+    return run(KEYS[:n_keys])
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return {(p, n): _run_keys(MODEL, YS, n, p) for p in ("ekf", "bootstrap") for n in (100, 1000)}
+
+
+def test_reference_kalman_matches_jaxfusion_ekf():
+    fr = ekf(MODEL, YS)
+    np.testing.assert_allclose(fr.filtered_means, KF_MEANS, atol=1e-10)
+    np.testing.assert_allclose(fr.log_likelihood, KF_LL, atol=1e-10)
+
+
+@pytest.mark.parametrize("proposal", ["ekf", "bootstrap"])
+def test_log_likelihood_unbiased_against_kalman(runs, proposal):
+    r = runs[(proposal, 1000)]
+    ll = np.asarray(r.log_likelihood)
+    assert np.all(np.isfinite(ll))
+    # The likelihood estimate (not its log) is unbiased: E[exp(ll - ll_KF)] = 1 within 4 SE.
+    ratio = np.exp(ll - KF_LL)
+    se = ratio.std(ddof=1) / np.sqrt(len(ratio))
+    assert abs(ratio.mean() - 1.0) < 4 * se + 1e-3, (ratio.mean(), se)
+    # and its log is close: mean within 3 std/sqrt(keys) + the Jensen bias var/2
+    assert abs(ll.mean() - KF_LL) < 3 * ll.std() / np.sqrt(len(ll)) + ll.var(), ll.mean() - KF_LL
+
+
+def test_ekf_proposal_far_more_efficient(runs):
+    # On a linear model the EKF proposal is the optimal proposal: with 100 particles its
+    # log-likelihood spread and mean error are smaller than the bootstrap's with 1000.
+    sd = {k: float(np.std(v.log_likelihood)) for k, v in runs.items()}
+    assert sd[("ekf", 100)] < 0.35, sd
+    assert sd[("ekf", 100)] < sd[("bootstrap", 1000)], sd
+    assert sd[("ekf", 1000)] < 0.5 * sd[("bootstrap", 1000)], sd
+    rmse = {
+        k: float(np.sqrt(np.mean((np.asarray(v.means) - KF_MEANS) ** 2))) for k, v in runs.items()
+    }
+    assert rmse[("ekf", 100)] < rmse[("bootstrap", 1000)], rmse
+
+
+@pytest.mark.parametrize("proposal", ["ekf", "bootstrap"])
+def test_means_and_covs_approach_kalman(runs, proposal):
+    err = {}
+    for n in (100, 1000):
+        m = np.asarray(runs[(proposal, n)].means)
+        err[n] = np.sqrt(np.mean((m - KF_MEANS) ** 2))
+    # Monte Carlo error ~ 1/sqrt(n): a factor sqrt(10) = 3.2 expected, ask for 2.
+    assert err[1000] < 0.5 * err[100], err
+    tol = {"ekf": 0.04, "bootstrap": 0.12}[proposal]
+    assert err[1000] < tol, err
+    covs = np.asarray(runs[(proposal, 1000)].covs).mean(axis=0)
+    ctol = {"ekf": 0.1, "bootstrap": 0.3}[proposal]
+    rel = np.abs(covs - KF_COVS).max(axis=(1, 2)) / np.abs(KF_COVS).max(axis=(1, 2))
+    assert rel.max() < ctol, rel.max()
+    ess = np.asarray(runs[(proposal, 1000)].ess)
+    assert np.all((ess >= 1 - 1e-9) & (ess <= 1000 + 1e-6))
+
+
+@pytest.mark.parametrize(
+    "case", ["G_column", "Q_rank_one"], ids=["nv<nx (G 2x1)", "Q semidefinite"]
+)
+def test_degenerate_transition_noise(case):
+    # G Q G^T singular: the proposal works in the noise coordinates v; the Kalman reference
+    # uses the same singular state covariance.
+    if case == "G_column":
+        Gc = np.array([[0.0], [1.0]])
+        Qv = np.array([[0.05]])
+        # "+ 0 * x[0]" makes G(x) depend on x formally: the per-particle G(x^i) path
+        model = _linear_model(Q=Qv, G=lambda x: jnp.asarray(Gc) + 0.0 * x[0])
+        GQG = Gc @ Qv @ Gc.T
+    else:
+        th = 0.3
+        v = np.array([np.cos(th), np.sin(th)])
+        GQG = 0.05 * np.outer(v, v)  # Cholesky of this fails in float64 (NaN): eigh fallback
+        model = _linear_model(Q=GQG)
+    ys = _simulate(GQG, seed=3)
+    _, _, ll_kf = _kalman(ys, GQG)
+    r = _run_keys(model, ys, 500, "ekf", n_keys=16)
+    ratio = np.exp(np.asarray(r.log_likelihood) - ll_kf)
+    se = ratio.std(ddof=1) / np.sqrt(len(ratio))
+    assert np.all(np.isfinite(r.means)) and np.all(np.isfinite(r.covs))
+    assert abs(ratio.mean() - 1.0) < 4 * se + 1e-3, (ratio.mean(), se)
+
+
+def test_constant_noise_map_is_shared():
+    x = jnp.ones((5, 2))
+    Gc = jnp.array([[0.0], [1.0]])
+    const = _linear_model(Q=np.array([[0.05]]), G=lambda x: Gc)
+    varying = _linear_model(Q=np.array([[0.05]]), G=lambda x: Gc * x[0])
+    assert _noise_factor(const, x).shape == (2, 1)
+    assert _noise_factor(varying, x).shape == (5, 2, 1)
+
+
+def test_psd_factor_of_singular_q():
+    th = 0.3
+    v = jnp.array([jnp.cos(th), jnp.sin(th)])
+    for Qs in (jnp.outer(v, v), jnp.array([[1.0, 2.0], [2.0, 4.0]]), jnp.diag(jnp.array([2.0, 0]))):
+        S = _psd_factor(Qs)
+        assert bool(jnp.all(jnp.isfinite(S)))
+        np.testing.assert_allclose(S @ S.T, Qs, atol=1e-12)
+    Qpd = jnp.array([[2.0, 0.3], [0.3, 1.0]])
+    np.testing.assert_allclose(_psd_factor(Qpd), jnp.linalg.cholesky(Qpd), atol=1e-14)
+
+
+def test_nonlinear_model_proposals_agree():
+    # Nonlinear f, h: the EKF proposal's linearisation is only approximate, the weights must
+    # correct it.  Both filters estimate the same posterior and likelihood.
+    def f(x, u):
+        return jnp.array([x[0] + 0.1 * x[1], 0.9 * x[1] - 0.3 * jnp.sin(x[0])])
+
+    def h(x, u):
+        return jnp.array([jnp.sin(x[0]) + 0.2 * x[1] ** 2])
+
+    model = jf.NonlinearGaussianSSM(f, h, 0.05 * np.eye(2), R, np.zeros(2), 0.25 * np.eye(2))
+    rng = np.random.default_rng(5)
+    x, ys = rng.normal(size=2) * 0.5, []
+    for _ in range(15):
+        ys.append(np.asarray(h(x, None)) + 0.1 * rng.normal(size=1))
+        x = np.asarray(f(x, None)) + rng.normal(size=2) * np.sqrt(0.05)
+    ys = np.array(ys)
+    r_e = _run_keys(model, ys, 1000, "ekf", n_keys=8)
+    r_b = _run_keys(model, ys, 6000, "bootstrap", n_keys=8)
+    m_e, m_b = np.asarray(r_e.means).mean(0), np.asarray(r_b.means).mean(0)
+    assert np.sqrt(np.mean((m_e - m_b) ** 2)) < 0.03
+    ll_e, ll_b = np.asarray(r_e.log_likelihood), np.asarray(r_b.log_likelihood)
+    assert abs(ll_e.mean() - ll_b.mean()) < 0.1, (ll_e.mean(), ll_b.mean())
+
+
+# ---------------------------------------------------------------------------------------
+# Resampling
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["systematic", "stratified", "multinomial"])
+@pytest.mark.parametrize("n", [8, 5])
+def test_resampling_unbiased(name, n):
+    M = 20000
+    w = np.array([0.3, 0.02, 0.0, 0.15, 0.25, 0.08, 0.2, 0.0])
+    lw = jnp.log(jnp.asarray(w)) + 7.0  # unnormalised, with two -inf
+    keys = jax.random.split(jax.random.key(0), M)
+    idx = jax.vmap(lambda k: rs.SCHEMES[name](k, lw, n))(keys)
+    assert idx.shape == (M, n) and idx.dtype == jnp.int32
+    counts = np.asarray(jax.vmap(lambda i: jnp.bincount(i, length=len(w)))(idx))
+    assert np.all(counts[:, w == 0] == 0)  # zero-weight particles are never chosen
+    mean, sd = counts.mean(0), counts.std(0)
+    # E[offspring_i] = n w_i, within 5 standard errors (+1e-9 for deterministic counts)
+    np.testing.assert_array_less(np.abs(mean - n * w), 5 * sd / np.sqrt(M) + 1e-9)
+    if name == "systematic":
+        # each count is floor or ceil of n w_i
+        assert np.all(np.abs(counts - n * w) < 1 + 1e-12)
+    if name == "stratified":
+        assert np.all(np.abs(counts - n * w) < 2 + 1e-12)
+    if name == "multinomial":
+        np.testing.assert_allclose(sd**2, n * w * (1 - w), rtol=0.1, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["systematic", "stratified", "multinomial"])
+def test_resampling_degenerate_weights(name):
+    key = jax.random.key(1)
+    dead = jnp.full((6,), -jnp.inf).at[2].set(jnp.nan)
+    idx = rs.SCHEMES[name](key, dead, 6000)
+    counts = np.bincount(np.asarray(idx), minlength=6)
+    assert np.all(np.abs(counts - 1000) < 200)  # uniform fallback
+    one = jnp.full((6,), -jnp.inf).at[4].set(-1e300)
+    assert np.all(np.asarray(rs.SCHEMES[name](key, one, 10)) == 4)
+    with pytest.raises(ValueError, match="n must"):
+        rs.SCHEMES[name](key, jnp.zeros(3), 0)
+
+
+def test_normalise_log_weights_huge_offset():
+    lw = jnp.full((50,), -5e63)
+    log_W, log_sum = rs.normalise_log_weights(lw)
+    np.testing.assert_allclose(log_W, -np.log(50), atol=1e-12)
+    assert np.isfinite(float(log_sum))
+
+
+# ---------------------------------------------------------------------------------------
+# Underflow, transforms, online API, options
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("proposal", ["bootstrap", "ekf"])
+def test_all_weights_underflow_gives_finite_output(proposal):
+    model = MODEL
+    # 1e200: squared residual overflows, log p(y|x) = -inf for every particle (bootstrap);
+    # 1e150: every log-weight is finite but near -1e300.
+    y = 1e200 if proposal == "bootstrap" else 1e150
+    ys = np.full((5, 1), y)
+    r = particle_filter(model, ys, None, jax.random.key(0), 64, proposal=proposal)
+    for a in r[:4]:
+        assert np.all(np.isfinite(np.asarray(a)))
+    assert float(r.log_likelihood) == pytest.approx(5 * LOG_LIKELIHOOD_FLOOR)
+    np.testing.assert_allclose(r.ess, 64.0)  # uniform fallback weights
+
+
+def test_same_key_same_result_jit_and_vmap(runs):
+    run = lambda k: particle_filter(MODEL, YS, None, k, 100, proposal="ekf")  # noqa: E731
+    a, b = run(KEYS[0]), run(KEYS[0])
+    c = run(KEYS[1])
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.allclose(a.means, c.means)
+    assert isinstance(a, ParticleFilterResult)
+    # vmap over keys (the fixture) equals the single-key runs
+    v = runs[("ekf", 100)]
+    np.testing.assert_allclose(v.means[0], a.means, atol=1e-12)
+    np.testing.assert_allclose(v.means[1], c.means, atol=1e-12)
+    np.testing.assert_allclose(v.log_likelihood[:2], [a.log_likelihood, c.log_likelihood])
+    # and under an outer jit
+    j = jax.jit(run)(KEYS[0])
+    np.testing.assert_allclose(j.means, a.means, atol=1e-12)
+    np.testing.assert_allclose(j.log_likelihood, a.log_likelihood, atol=1e-10)
+
+
+def test_online_steps_equal_scan():
+    r = particle_filter(MODEL, YS, None, jax.random.key(3), 100, proposal="ekf")
+    st = pf_init(MODEL, jax.random.PRNGKey(3), 100)  # a legacy key: same bits as key(3)
+    means, ess = [], []
+    for y in YS:
+        st, m, P = pf_step(MODEL, st, y, proposal="ekf")
+        means.append(m)
+        ess.append(st.ess)
+    np.testing.assert_allclose(np.array(means), r.means, atol=1e-12)
+    np.testing.assert_allclose(np.array(ess), r.ess, atol=1e-9)
+    np.testing.assert_allclose(st.log_likelihood, r.log_likelihood, atol=1e-10)
+    assert int(st.step) == N_STEPS
+
+
+@pytest.mark.parametrize("thr", [0.0, 1.0])
+def test_log_likelihood_unbiased_never_and_always_resampling(thr):
+    # The likelihood recursion must be right both with the weights carried over many steps
+    # (never resample) and with uniform weights after every step (always resample).
+    r = _run_keys(MODEL, YS, 200, "ekf", n_keys=16, resampling="stratified", ess_threshold=thr)
+    assert bool(np.all(np.asarray(r.resampled) == (thr == 1.0)))
+    ratio = np.exp(np.asarray(r.log_likelihood) - KF_LL)
+    se = ratio.std(ddof=1) / np.sqrt(len(ratio))
+    assert abs(ratio.mean() - 1.0) < 4 * se + 1e-3, (ratio.mean(), se)
+    if thr == 0.0:
+        # without resampling the weights degenerate: ESS falls over time
+        ess = np.asarray(r.ess).mean(0)
+        assert ess[-1] < ess[1]
+
+
+def test_bad_inputs_raise_naming_argument():
+    model = MODEL
+    key = jax.random.key(0)
+    for n in (0, -3, 2.5, True, None):
+        with pytest.raises(ValueError, match="num_particles"):
+            particle_filter(model, YS, None, key, n)
+    with pytest.raises(ValueError, match="proposal"):
+        particle_filter(model, YS, None, key, 10, proposal="optimal")
+    with pytest.raises(ValueError, match="resampling"):
+        particle_filter(model, YS, None, key, 10, resampling="residual")
+    for thr in (-0.1, 1.5, float("nan"), "half"):
+        with pytest.raises(ValueError, match="ess_threshold"):
+            particle_filter(model, YS, None, key, 10, ess_threshold=thr)
+    with pytest.raises(ValueError, match="key"):
+        particle_filter(model, YS, None, jnp.zeros(3), 10)
+    with pytest.raises(ValueError, match="ys"):
+        particle_filter(model, YS[:, None], None, key, 10)
+    with pytest.raises(ValueError, match="us"):
+        particle_filter(model, YS, np.zeros((3, 1)), key, 10)
+    with pytest.raises(ValueError, match="model"):
+        particle_filter("model", YS, None, key, 10)
+    with pytest.raises(ValueError, match="num_particles"):
+        pf_init(model, key, 0)
+    with pytest.raises(ValueError, match="proposal"):
+        pf_step(model, pf_init(model, key, 4), YS[0], proposal="x")
