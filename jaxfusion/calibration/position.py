@@ -244,8 +244,11 @@ def fit_position(
 def _fit(robot, q, acc, omega, R, kappa, rho0, static_acc, cov_o):
     n, dtype = q.shape[0], q.dtype
     A, b = _system(robot, q, _calibrated(acc, static_acc, R, kappa, rho0), omega)
-    sv = jnp.linalg.svd(A, compute_uv=False)
     l, RA = _lstsq(A, b)
+    # Rank indicator from the QR factor itself (|R_ii|, largest first) rather than a separate
+    # SVD of A: two independent batched LAPACK calls under vmap were seen to deadlock on a
+    # 2-core CPU with jaxlib 0.10.2.
+    sv = jnp.sort(jnp.abs(jnp.diag(RA)))[::-1]
     r = b - A @ l
     sigma2 = (r @ r) / (2 * n - 3)
     RAinv = jsl.solve_triangular(RA, jnp.eye(3, dtype=dtype))
