@@ -42,7 +42,10 @@ subtracted first, :math:`m = \kappa R(y - y^{st})`.  In flange axes the gravity 
 sensor bias and, above all, with the leak :math:`g\,\delta\times R_f^Te_z` that a small
 orientation error :math:`\delta` puts into the horizontal components (an error of
 :math:`g\delta/\omega^2` in :math:`l`); only the far smaller rotation of the centripetal
-term by :math:`\delta` remains.
+term by :math:`\delta` remains.  The static reading brings its own noise, though: in the
+calibration study (0.02 m/s^2 noise, 100 static samples per pose) the two effects are of the
+same size and the plain fit is slightly better; the subtraction pays off when the orientation
+is poorly known or the static reading is averaged longer.
 
 **Solution.**  Least squares by QR, :math:`A = QR_A`, :math:`\hat l = R_A^{-1}Q^Tb`
 (triangular solve), residual variance :math:`\hat\sigma^2 = \|b - A\hat l\|^2/(2n - 3)` and

@@ -111,23 +111,58 @@ def _mm(A: Float[Array, "m k"], B: Float[Array, "k ..."]) -> Array:
 _UNROLL_MAX = 4
 
 
+def _cholesky_entries(S: Float[Array, "n n"]):
+    """Unrolled Cholesky ``S = L L^T`` of a small ``S``: ``(L, inv_d, log_d)`` with ``L`` a
+    nested list of scalars (``L[i][j]``, ``j <= i``), ``inv_d[j] = 1 / L[j][j]`` (from one
+    ``rsqrt`` per pivot, so the solves multiply instead of divide) and ``log_d[j] = log L_jj^2``.
+    """
+    n = S.shape[0]
+    L = [[None] * n for _ in range(n)]
+    inv_d, log_d = [], []
+    for j in range(n):
+        d = S[j, j]
+        for k in range(j):
+            d = d - L[j][k] * L[j][k]
+        rs = jax.lax.rsqrt(d)
+        L[j][j] = d * rs
+        inv_d.append(rs)
+        log_d.append(jnp.log(d))
+        for i in range(j + 1, n):
+            t = S[i, j]
+            for k in range(j):
+                t = t - L[i][k] * L[j][k]
+            L[i][j] = t * rs
+    return L, inv_d, log_d
+
+
+def _forward_rows(L, inv_d, B: list) -> list:
+    """Rows of ``L^{-1} B`` (forward substitution) for ``L`` from :func:`_cholesky_entries`."""
+    rows = []
+    for i, b in enumerate(B):
+        for k in range(i):
+            b = b - L[i][k] * rows[k]
+        rows.append(b * inv_d[i])
+    return rows
+
+
+def _backward_rows(L, inv_d, B: list) -> list:
+    """Rows of ``L^{-T} B`` (back substitution) for ``L`` from :func:`_cholesky_entries`."""
+    n = len(B)
+    rows = [None] * n
+    for i in reversed(range(n)):
+        b = B[i]
+        for k in range(i + 1, n):
+            b = b - L[k][i] * rows[k]
+        rows[i] = b * inv_d[i]
+    return rows
+
+
 def _cholesky(S: Float[Array, "n n"]) -> Float[Array, "n n"]:
     """Lower Cholesky factor of a symmetric ``S`` (NaN where ``S`` is not positive definite)."""
     n = S.shape[0]
     if n == 0 or n > _UNROLL_MAX:
         return jnp.linalg.cholesky(S)
-    L = [[None] * n for _ in range(n)]
-    for j in range(n):
-        d = S[j, j]
-        for k in range(j):
-            d = d - L[j][k] * L[j][k]
-        d = jnp.sqrt(d)
-        L[j][j] = d
-        for i in range(j + 1, n):
-            t = S[i, j]
-            for k in range(j):
-                t = t - L[i][k] * L[j][k]
-            L[i][j] = t / d
+    L, _, _ = _cholesky_entries(S)
     zero = jnp.zeros((), S.dtype)
     return jnp.stack([jnp.stack([L[i][j] if j <= i else zero for j in range(n)]) for i in range(n)])
 
@@ -255,16 +290,28 @@ def measurement_update(
     R = R * (o[:, None] * o[None, :]) + jnp.diag(1 - o)
 
     HP = _mm(H, P)  # (ny, nx); P symmetric so (P H^T)^T
-    L = _cholesky(_symmetrise(_mm(HP, H.T) + R))  # S = H P H^T + R = L L^T
-    # One forward solve for both the gain and the whitened innovation: L^{-1} [H P | r].
-    W = _solve_lower(L, jnp.concatenate([HP, r[:, None]], axis=1))
-    Kt = _solve_lower_T(L, W[:, :-1])  # S^{-1} H P = K^T
-    z = W[:, -1]
+    S = _symmetrise(_mm(HP, H.T) + R)  # S = H P H^T + R = L L^T
+    ny = S.shape[0]
+    if 0 < ny <= _UNROLL_MAX:
+        # Unrolled: the factor stays a list of scalars and the solves work on rows of [HP | r],
+        # so no matrix is stacked only to be sliced again (each such round trip is a kernel).
+        L, inv_d, log_d = _cholesky_entries(S)
+        W = _forward_rows(L, inv_d, [jnp.concatenate([HP[i], r[i : i + 1]]) for i in range(ny)])
+        Kt = jnp.stack(_backward_rows(L, inv_d, [w[:-1] for w in W]))  # S^{-1} H P = K^T
+        z = jnp.stack([w[-1] for w in W])
+        log_det_half = 0.5 * sum(log_d)
+    else:
+        L = _cholesky(S)
+        # One forward solve for both the gain and the whitened innovation: L^{-1} [H P | r].
+        W = _solve_lower(L, jnp.concatenate([HP, r[:, None]], axis=1))
+        Kt = _solve_lower_T(L, W[:, :-1])  # S^{-1} H P = K^T
+        z = W[:, -1]
+        log_det_half = jnp.sum(jnp.log(jnp.diagonal(L)))
 
     K = Kt.T
     m_post = m + _mm(K, r)
     A = jnp.eye(m.shape[0], dtype=P.dtype) - _mm(K, H)
     P_post = _symmetrise(_mm(_mm(A, P), A.T) + _mm(_mm(K, R), Kt))
-    log_lik = -0.5 * jnp.sum(z * z) - jnp.sum(jnp.log(jnp.diagonal(L)))
+    log_lik = -0.5 * jnp.sum(z * z) - log_det_half
     log_lik = log_lik - 0.5 * _LOG_2PI * jnp.sum(o)
     return m_post, P_post, log_lik

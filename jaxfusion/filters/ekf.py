@@ -12,7 +12,9 @@ For ``k = 0 .. N-1`` (DESIGN §7), starting from the prior ``x_0 ~ N(m0, P0)``:
    ``F_k = df/dx`` at ``m_{k|k}``.
 
 The same :func:`_step` serves the offline scan (:func:`ekf`) and the online, one-sample-at-a-time
-use (:func:`ekf_init` / :func:`ekf_step`).
+use: :func:`ekf_init` / :func:`ekf_step` (jitted, the model's arrays traced, so new values need
+no recompilation) and :func:`ekf_online` (ahead-of-time compiled with the model frozen in, for
+the lowest latency in a robot loop).
 
 Precision: the working dtype is the model's (``m0, P0, Q, R``; a float32 model filters in
 float32 even with x64 enabled); measurements and inputs are cast to it.
@@ -33,7 +35,7 @@ from .._types import Array, Float
 from ..ssm import FilterResult, NonlinearGaussianSSM
 from ._core import measurement_update, predict, process_cov
 
-__all__ = ["EKFState", "ekf", "ekf_init", "ekf_step"]
+__all__ = ["EKFState", "OnlineEKF", "ekf", "ekf_init", "ekf_online", "ekf_step"]
 
 
 class EKFState(NamedTuple):
@@ -344,3 +346,126 @@ def ekf_step(
     except TypeError:  # an unhashable non-array leaf: let equinox handle it
         return _ekf_step_filter_jit(model, state, y, u, q_scale, R)
     return _ekf_step_jit(static, arrays, state, y, u, q_scale, R)
+
+
+# ---------------------------------------------------------------------------------------
+# Ahead-of-time compiled online stepper
+# ---------------------------------------------------------------------------------------
+class OnlineEKF:
+    """An EKF for a real-time loop: the step compiled ahead of time with the model frozen in.
+
+    Build it with :func:`ekf_online`.  :meth:`step` is pure; :meth:`update` keeps the state in
+    the object.  Both run the same :func:`_step` as :func:`ekf` (so a loop over a record
+    reproduces the scan), with ``q_scale = 1`` and the model's ``R``.
+
+    Trade-off: the model's arrays (``Q``, ``R``, the robot parameters inside ``f``/``h``, ...)
+    are *constants* of the compiled step — that is what makes a call cheap (only ``state, y, u``
+    cross into the executable, and XLA folds the constants) — so changing a value (a new ``Q``
+    after tuning, say) needs a new :func:`ekf_online` (one compilation, ~seconds).  Use
+    :func:`ekf_step` where the model changes between calls, or for ``q_scale`` / a per-step
+    ``R``.
+
+    Attributes:
+        model: the model, cast to the working ``dtype``.
+        dtype: working floating dtype.
+        initial_state: :class:`EKFState` holding the prior ``N(m0, P0)`` of ``x_0``.
+        state: the current state of :meth:`update` (starts at ``initial_state``).
+        nu: input size the step was compiled for (``None`` until the first call if not given).
+    """
+
+    def __init__(self, model: NonlinearGaussianSSM, dtype=None, nu: int | None = None):
+        if not isinstance(model, NonlinearGaussianSSM):
+            raise ValueError(f"model must be a NonlinearGaussianSSM, got {type(model).__name__}")
+        model.check()
+        self.dtype = jnp.dtype(_dtype(model) if dtype is None else dtype)
+        if not jnp.issubdtype(self.dtype, jnp.floating):
+            raise ValueError(f"dtype must be a floating dtype, got {self.dtype}")
+        self.model = model.astype(self.dtype)
+        self.initial_state = _init(self.model)
+        self.state = self.initial_state
+        self.nu = None
+        self._np_dtype = np.dtype(self.dtype)
+        self._compiled = None
+        if nu is not None:
+            self._compile(int(nu))
+
+    def _compile(self, nu: int) -> None:
+        if nu < 0:
+            raise ValueError(f"nu must be >= 0, got {nu}")
+        model, dtype, ny = self.model, self.dtype, self.model.ny
+        _check_output_shapes(model, model.m0, jnp.zeros((nu,), dtype))
+
+        def step(state, y, u):
+            return _ekf_online_step(model, state, y, u)
+
+        spec = lambda *shape: jax.ShapeDtypeStruct(shape, dtype)
+        state_spec = jax.tree_util.tree_map(
+            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), self.initial_state
+        )
+        self._compiled = jax.jit(step).lower(state_spec, spec(ny), spec(nu)).compile()
+        self._zero_u = np.zeros((0,), self._np_dtype)
+        self.nu = nu
+
+    def _args(self, y, u):
+        # The executable takes exactly (ny,) and (nu,) arrays of the working dtype.
+        y = np.asarray(y, self._np_dtype)
+        u = self._zero_u if u is None and self.nu in (None, 0) else np.asarray(u, self._np_dtype)
+        if self._compiled is None:
+            if u.ndim != 1:
+                raise ValueError(f"u must have shape (nu,), got {tuple(u.shape)}")
+            self._compile(u.shape[0])
+        if y.shape != (self.model.ny,):
+            raise ValueError(f"y must have shape ({self.model.ny},), got {tuple(y.shape)}")
+        if u.shape != (self.nu,):
+            raise ValueError(f"u must have shape ({self.nu},), got {tuple(u.shape)}")
+        return y, u
+
+    def step(
+        self, state: EKFState, y: Float[Array, " ny"], u: Float[Array, " nu"] | None = None
+    ) -> tuple[EKFState, Float[Array, " nx"], Float[Array, "nx nx"]]:
+        """One EKF step, pure: ``(new_state, filtered_mean (nx,), filtered_cov (nx, nx))``.
+
+        Args:
+            state: :class:`EKFState` (``initial_state`` or a previous result), working dtype.
+            y: measurement ``(ny,)`` (NumPy or JAX; ``NaN`` = missing component).
+            u: input ``(nu,)``, or ``None`` for a model without inputs.
+        """
+        y, u = self._args(y, u)
+        return self._compiled(state, y, u)
+
+    def update(self, y: Float[Array, " ny"], u: Float[Array, " nu"] | None = None) -> np.ndarray:
+        """Advance the internal ``state`` by one sample; return the filtered mean as NumPy."""
+        self.state, m_f, _ = self.step(self.state, y, u)
+        return np.asarray(m_f)
+
+    def reset(self, state: EKFState | None = None) -> None:
+        """Restart :meth:`update` from ``state`` (default: ``initial_state``)."""
+        self.state = self.initial_state if state is None else state
+
+
+def _ekf_online_step(model, state, y, u):
+    new, (m_f, P_f, _, _) = _step(model, state, (y, u, None, None))
+    return new, m_f, P_f
+
+
+def ekf_online(model: NonlinearGaussianSSM, dtype=None, *, nu: int | None = None) -> OnlineEKF:
+    """An :class:`OnlineEKF`: the EKF step compiled ahead of time (``jax.jit(...).lower(...)
+    .compile()``) with the model's arrays closed over, for low-latency online use.
+
+    Args:
+        model: :class:`~jaxfusion.NonlinearGaussianSSM`; its values are frozen into the
+            compiled step (rebuild to change ``Q``, ``R`` or the robot parameters).
+        dtype: working dtype (default: the model's, as :func:`ekf`).
+        nu: input size; compiles now if given, else on the first call (from ``u``'s shape).
+
+    Returns:
+        :class:`OnlineEKF` with ``step(state, y, u) -> (state, mean, cov)`` (pure) and
+        ``update(y, u) -> mean`` (state kept inside, NumPy out).
+
+    Example::
+
+        filt = ekf_online(model, nu=2)
+        for y, u in robot_loop():
+            x_hat = filt.update(y, u)   # NumPy in, NumPy out
+    """
+    return OnlineEKF(model, dtype, nu)

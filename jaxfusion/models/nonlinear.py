@@ -23,14 +23,18 @@ component.  Euler stays the default because it is the seed's choice and the chea
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
 from .._checks import as_array
-from ..robot.accelerometer import accelerometer
+from ..robot.accelerometer import accelerometer, accelerometer_and_jacobians
 from ..robot.dynamics import (
+    _matmul2,
     arm_acceleration,
+    arm_acceleration_and_jacobian,
     mass_matrix_inverse,
     state_derivative,
+    state_derivative_and_jacobian,
     static_state,
 )
 from ..robot.params import TwoLinkFlexible
@@ -62,6 +66,60 @@ class NonlinearModel(eqx.Module):
         b_qm, b_acc = C.split_bias(x, N_CORE, self.bias)
         qdda = arm_acceleration(r, qa, qm, qda, qdm)
         return jnp.concatenate([qm + b_qm, accelerometer(r, qa, qda, qdda) + b_acc])
+
+    # -- structure-aware Jacobians (used by the EKF/EKS through ``value_and_jacobian``) ------
+    def f_and_jacobian(self, x, u):
+        """``(f(x, u), df/dx)``.
+
+        Euler: ``x_{j+1} = x_j + h xdot(x_j)`` has Jacobian ``I + h A(x_j)`` with the block
+        structure of :func:`~jaxfusion.robot.dynamics.state_derivative_and_jacobian` (2-wide
+        autodiff of the pieces, closed-form 2×2 solves), chained over the sub-steps; the bias
+        states are carried with an identity block.  RK4: one forward-mode pass (``jacfwd``).
+        """
+        nx = x.shape[0]
+        if self.method != "euler":
+            both = lambda z: (lambda v: (v, v))(self.f(z, u))
+            F, xn = jax.jacfwd(both, has_aux=True)(x)
+            return xn, F
+        hstep = self.Ts / self.substeps
+        xc = x[:N_CORE]
+        Fc = None
+        for _ in range(self.substeps):
+            xdot, A = state_derivative_and_jacobian(self.robot, xc, u)
+            Fj = jnp.eye(N_CORE, dtype=x.dtype) + hstep * A
+            Fc = Fj if Fc is None else jnp.matmul(Fj, Fc, precision=jax.lax.Precision.HIGHEST)
+            xc = xc + hstep * xdot
+        xn = C.with_bias_transition(xc, x, N_CORE, self.bias)
+        if not self.bias:
+            return xn, Fc
+        F = jnp.eye(nx, dtype=x.dtype)
+        return xn, F.at[:N_CORE, :N_CORE].set(Fc)
+
+    def h_and_jacobian(self, x, u):
+        """``(h(x, u), dh/dx)``: the motor-angle rows select ``q_m^a`` (and ``b_qm``); the
+        accelerometer rows are ``dy/d(q_a, qd_a)`` plus ``dy/dqdd_a`` times
+        ``d qdd_a / dx`` (:func:`~jaxfusion.robot.dynamics.arm_acceleration_and_jacobian`),
+        all 2×2 pieces; ``qdd_a`` and ``M_a`` are computed once for the value and the Jacobian.
+        """
+        r = self.robot
+        dt = x.dtype
+        nx = x.shape[0]
+        qa, qm, qda, qdm = x[0:2], x[2:4], x[4:6], x[6:8]
+        b_qm, b_acc = C.split_bias(x, N_CORE, self.bias)
+        qdda, Ja = arm_acceleration_and_jacobian(r, qa, qm, qda, qdm)
+        yacc, (dy_dq, dy_dw, dy_da) = accelerometer_and_jacobians(r, qa, qda, qdda)
+        z = jnp.zeros((2, 2), dt)
+        direct = jnp.concatenate([dy_dq, z, dy_dw, z], axis=1)
+        H_acc = (direct + _matmul2(dy_da, Ja)).astype(dt)
+        eye = jnp.eye(2, dtype=dt)
+        H_qm = jnp.concatenate([z, eye, z, z], axis=1)
+        if self.bias:
+            zb = jnp.zeros((2, 2), dt)
+            H_qm = jnp.concatenate([H_qm, eye, zb], axis=1)
+            H_acc = jnp.concatenate([H_acc, zb, eye], axis=1)
+        H = jnp.concatenate([H_qm, H_acc], axis=0)
+        assert H.shape == (4, nx)
+        return jnp.concatenate([qm + b_qm, yacc + b_acc]), H
 
     def G(self, x):
         """Noise map ``(nx, nv)``: torque disturbances into the velocities."""
@@ -113,4 +171,26 @@ def nonlinear(
     Gdummy = jnp.zeros((N_CORE, 4), dtype=dt)
     _, Q, m0, P0 = C.augment_noise(Gdummy, Q, m0, P0, bias)
     R = C.diag_sq(qm_std, qm_std, acc_std, acc_std, dtype=dt)
-    return NonlinearGaussianSSM(mod.f, mod.h, Q, R, m0, P0, G=mod.G)
+    return NonlinearGaussianSSM(
+        _WithJacobian(mod, "f"), _WithJacobian(mod, "h"), Q, R, m0, P0, G=mod.G
+    )
+
+
+class _WithJacobian(eqx.Module):
+    """``model.f`` or ``model.h`` of model 1 as a callable ``(x, u) -> value`` that also offers
+    the structure-aware ``value_and_jacobian(x, u)`` the filters look for
+    (:func:`jaxfusion.filters._core.value_and_jacobian`)."""
+
+    model: NonlinearModel
+    name: str = eqx.field(static=True)
+
+    def __call__(self, x, u):
+        return getattr(self.model, self.name)(x, u)
+
+    def value_and_jacobian(self, x, u):
+        return getattr(self.model, f"{self.name}_and_jacobian")(x, u)
+
+    @property
+    def __self__(self) -> NonlinearModel:
+        """The model the function belongs to (as for a bound method)."""
+        return self.model

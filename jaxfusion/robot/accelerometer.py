@@ -17,10 +17,11 @@ norm ``g`` and points "up" in sensor axes (at ``q_a = 0``, ``acc_angle = 0``: ``
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from .._types import Array, Float
-from .kinematics import _rot, point_acceleration, sensor_point
+from .kinematics import _matvec2, _rot, point_acceleration, sensor_point
 from .params import TwoLinkFlexible
 
 
@@ -43,7 +44,7 @@ def accelerometer(
     """
     rhodd = point_acceleration(sensor_point, robot, qa, qda, qdda)
     g_b = jnp.stack([jnp.zeros_like(robot.g), robot.g])
-    return sensor_rotation(robot, qa) @ (rhodd + g_b) + robot.acc_bias
+    return _matvec2(sensor_rotation(robot, qa), rhodd + g_b) + robot.acc_bias
 
 
 def arm_acceleration_from_accelerometer(
@@ -61,9 +62,27 @@ def arm_acceleration_from_accelerometer(
     given the (estimated) ``qa, qda``.  ``J_acc`` is 2×2 and invertible away from the
     singular configurations where the sensor point lies on the line through joint 1.
     """
+    from .dynamics import _solve2
     from .kinematics import point_jacobian_dot_times_qd, sensor_jacobian
 
     g_b = jnp.stack([jnp.zeros_like(robot.g), robot.g])
-    rhs = sensor_rotation(robot, qa).T @ (y_acc - robot.acc_bias) - g_b
+    rhs = _matvec2(sensor_rotation(robot, qa).T, y_acc - robot.acc_bias) - g_b
     rhs = rhs - point_jacobian_dot_times_qd(sensor_point, robot, qa, qda)
-    return jnp.linalg.solve(sensor_jacobian(robot, qa), rhs)
+    return _solve2(sensor_jacobian(robot, qa), rhs)  # closed-form 2x2 solve (Cramer)
+
+
+def accelerometer_and_jacobians(
+    robot: TwoLinkFlexible,
+    qa: Float[Array, "2"],
+    qda: Float[Array, "2"],
+    qdda: Float[Array, "2"],
+) -> tuple[Float[Array, "2"], tuple[Array, Array, Array]]:
+    """``y_acc`` (as :func:`accelerometer`) and its 2×2 Jacobians with respect to ``qa``,
+    ``qda`` and ``qdda``, from one 6-wide forward-mode pass (the value as its auxiliary)."""
+
+    def both(q, w, a):
+        y = accelerometer(robot, q, w, a)
+        return y, y
+
+    jacs, y = jax.jacfwd(both, argnums=(0, 1, 2), has_aux=True)(qa, qda, qdda)
+    return y, jacs

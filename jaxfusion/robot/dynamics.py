@@ -16,9 +16,11 @@ against an energy balance.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from .._types import Array, Float
+from .kinematics import _matvec2
 from .params import TwoLinkFlexible
 
 
@@ -132,13 +134,15 @@ def state_derivative(
 
 def rigid_inverse_dynamics(robot: TwoLinkFlexible, qa, qda, qdda) -> Float[Array, "2"]:
     """Arm-side torque the *arm* needs: ``M_a qdd + C + G`` (the gearbox must transmit it)."""
-    return mass_matrix(robot, qa) @ qdda + coriolis(robot, qa, qda) + gravity(robot, qa)
+    return _matvec2(mass_matrix(robot, qa), qdda) + coriolis(robot, qa, qda) + gravity(robot, qa)
 
 
 def kinetic_energy(robot: TwoLinkFlexible, x: Float[Array, "8"]) -> Float[Array, ""]:
     """``0.5 qd_a^T M_a qd_a + 0.5 qd_m^T M_m qd_m``."""
     qa, qda, qdm = x[0:2], x[4:6], x[6:8]
-    return 0.5 * qda @ mass_matrix(robot, qa) @ qda + 0.5 * jnp.sum(robot.motor_inertia * qdm**2)
+    return 0.5 * jnp.sum(qda * _matvec2(mass_matrix(robot, qa), qda)) + 0.5 * jnp.sum(
+        robot.motor_inertia * qdm**2
+    )
 
 
 def potential_energy(robot: TwoLinkFlexible, x: Float[Array, "8"]) -> Float[Array, ""]:
@@ -152,7 +156,7 @@ def potential_energy(robot: TwoLinkFlexible, x: Float[Array, "8"]) -> Float[Arra
 
 
 def _solve2(M: Float[Array, "2 2"], b: Float[Array, "2"]) -> Float[Array, "2"]:
-    """Solve a 2x2 SPD system in closed form (Cramer's rule; one fused XLA kernel)."""
+    """Solve a nonsingular 2x2 system in closed form (Cramer's rule; fuses, no LAPACK call)."""
     det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
     return jnp.stack([M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]]) / det
 
@@ -173,3 +177,81 @@ def mass_matrix_inverse(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[
     M = mass_matrix(robot, qa)
     det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
     return jnp.array([[M[1, 1], -M[0, 1]], [-M[1, 0], M[0, 0]]]) / det
+
+
+# ---------------------------------------------------------------------------------------
+# Values with their Jacobians, for the EKF (structure-aware: 2-wide autodiff of the pieces)
+# ---------------------------------------------------------------------------------------
+def _matmul2(A: Float[Array, "2 2"], B: Float[Array, "2 n"]) -> Float[Array, "2 n"]:
+    """``A @ B`` for a 2x2 ``A``, elementwise."""
+    return A[:, 0:1] * B[0:1, :] + A[:, 1:2] * B[1:2, :]
+
+
+def _elementwise_derivative(fn, x):
+    """``(fn(x), fn'(x))`` for an elementwise ``fn`` (one forward-mode pass, tangent ones)."""
+    return jax.jvp(fn, (x,), (jnp.ones_like(x),))
+
+
+def arm_acceleration_and_jacobian(
+    robot: TwoLinkFlexible, qa, qm, qda, qdm
+) -> tuple[Float[Array, "2"], Float[Array, "2 8"]]:
+    r"""``qdd_a`` (as :func:`arm_acceleration`) and its Jacobian with respect to
+    ``x = (q_a, q_m^a, qd_a, qd_m^a)``, ``(2,)`` and ``(2, 8)``.
+
+    Differentiating ``M_a(q_a) qdd_a = b(x)``, ``b = -(C + G + T(q_a - q_m) + D(qd_a - qd_m))``:
+
+    .. math::
+        \frac{\partial \ddot q_a}{\partial x} = M_a^{-1}\Big(\frac{\partial b}{\partial x}
+        - \frac{\partial (M_a \ddot q_a)}{\partial q_a}\Big|_{\ddot q_a\ \text{fixed}}\Big),
+
+    where the spring and damping parts are diagonal 2×2 blocks and ``C + G`` and
+    ``M_a qdd_a`` are differentiated by 2-wide forward-mode autodiff; ``M_a^{-1}`` in closed
+    form.  ``tests/test_online.py`` checks the result against ``jax.jacfwd``.
+    """
+    delta = qa - qm
+    T, Tp = _elementwise_derivative(lambda dl: spring(robot, dl), delta)
+    cg = lambda q, w: coriolis(robot, q, w) + gravity(robot, q)
+    M = mass_matrix(robot, qa)
+    qdda = _solve2(M, -(cg(qa, qda) + T + damping(robot, qda - qdm)))
+    dcg_dq, dc_dw = jax.jacfwd(cg, argnums=(0, 1))(qa, qda)
+    dmq_dq = jax.jacfwd(lambda q: _matvec2(mass_matrix(robot, q), qdda))(qa)
+    d = jnp.broadcast_to(robot.d, (2,))
+    db = jnp.concatenate(
+        [-(dcg_dq + dmq_dq + jnp.diag(Tp)), jnp.diag(Tp), -(dc_dw + jnp.diag(d)), jnp.diag(d)],
+        axis=1,
+    )
+    return qdda, _matmul2(mass_matrix_inverse(robot, qa), db)
+
+
+def state_derivative_and_jacobian(
+    robot: TwoLinkFlexible, x: Float[Array, "8"], tau: Float[Array, "2"]
+) -> tuple[Float[Array, "8"], Float[Array, "8 8"]]:
+    r"""``xdot`` (as :func:`state_derivative`) and ``A = d xdot / dx`` ``(8, 8)``.
+
+    ``A`` has the block structure of the flexible model: rows of ``q_a, q_m^a`` are the
+    identity on the velocities, the arm-acceleration rows come from
+    :func:`arm_acceleration_and_jacobian`, and the motor-acceleration rows are diagonal 2×2
+    blocks ``(T', -T', d, -d - F') / (eta^2 J_m)``.
+    """
+    qa, qm, qda, qdm = x[0:2], x[2:4], x[4:6], x[6:8]
+    qdda, Ja = arm_acceleration_and_jacobian(robot, qa, qm, qda, qdm)
+    T, Tp = _elementwise_derivative(lambda dl: spring(robot, dl), qa - qm)
+    Fr, Fp = _elementwise_derivative(lambda w: friction(robot, w), qdm)
+    jm = robot.motor_inertia
+    qddm = (tau + T + damping(robot, qda - qdm) - Fr) / jm
+    d = jnp.broadcast_to(robot.d, (2,))
+    Jm = jnp.concatenate(
+        [jnp.diag(Tp / jm), jnp.diag(-Tp / jm), jnp.diag(d / jm), jnp.diag(-(d + Fp) / jm)],
+        axis=1,
+    )
+    z, eye = jnp.zeros((2, 2), x.dtype), jnp.eye(2, dtype=x.dtype)
+    A = jnp.concatenate(
+        [
+            jnp.concatenate([z, z, eye, z], axis=1),
+            jnp.concatenate([z, z, z, eye], axis=1),
+            Ja.astype(x.dtype),
+            Jm.astype(x.dtype),
+        ],
+        axis=0,
+    )
+    return jnp.concatenate([qda, qdm, qdda, qddm]), A

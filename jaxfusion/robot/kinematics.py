@@ -30,6 +30,12 @@ def _rot(a) -> Array:
     return jnp.array([[c, -s], [s, c]])
 
 
+def _matvec2(A: Float[Array, "2 2"], v: Float[Array, "2"]) -> Float[Array, "2"]:
+    """``A @ v`` for a 2x2 ``A``, written elementwise: XLA fuses it with its neighbours instead
+    of calling a matrix-product kernel for four multiplications (also under ``jacfwd``)."""
+    return A[:, 0] * v[0] + A[:, 1] * v[1]
+
+
 def elbow(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[Array, "2"]:
     """Position of joint 2 in the base x–z plane, ``(2,)``."""
     return robot.l[0] * jnp.stack([jnp.cos(qa[0]), jnp.sin(qa[0])])
@@ -47,7 +53,7 @@ def sensor_point(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[Array, 
     ``acc_pos = (a, b)``: ``a`` along link 2 from joint 2, ``b`` along the link's normal
     (link axis turned +90° toward +z).
     """
-    return elbow(robot, qa) + _rot(qa[0] + qa[1]) @ robot.acc_pos
+    return elbow(robot, qa) + _matvec2(_rot(qa[0] + qa[1]), robot.acc_pos)
 
 
 def point_jacobian(point: Callable, robot, qa: Float[Array, "2"]) -> Float[Array, "2 2"]:

@@ -130,6 +130,22 @@ def _run(model, ys, us, max_iter, m, gamma, covariance_term, diagonal):
 _run_jit = eqx.filter_jit(_run)
 
 
+def _traced(model, m, gamma):
+    """``m`` and ``gamma`` as arrays, so that new values reuse the compiled loop (Python
+    scalars would be static arguments of ``eqx.filter_jit``: one compilation per value)."""
+    return jnp.asarray(int(m), jnp.int32), jnp.asarray(float(gamma), model.Q.dtype)
+
+
+def _run_batch(model, Q0s, ys, us, max_iter, m, gamma, covariance_term, diagonal):
+    def one(Q0):
+        return _run(with_Q(model, Q0), ys, us, max_iter, m, gamma, covariance_term, diagonal)
+
+    return jax.vmap(one)(Q0s)
+
+
+_run_batch_jit = eqx.filter_jit(_run_batch)
+
+
 def em(
     model: NonlinearGaussianSSM,
     ys,
@@ -155,7 +171,8 @@ def em(
         for a linear Gaussian model (EM's monotonicity).
     """
     _check(model, ys, max_iter, m, gamma)
-    return _run_jit(model, ys, us, int(max_iter), int(m), float(gamma), True, bool(diagonal))
+    m, gamma = _traced(model, m, gamma)
+    return _run_jit(model, ys, us, int(max_iter), m, gamma, True, bool(diagonal))
 
 
 def alt2(
@@ -171,7 +188,8 @@ def alt2(
     """Alt. 2: ``Q`` computed directly from the model and the smoothed states (the residuals
     ``xs_i - F_1(xs_{i-1})`` mapped through ``F_2^+``), iterated with the smoother like EM."""
     _check(model, ys, max_iter, m, gamma)
-    return _run_jit(model, ys, us, int(max_iter), int(m), float(gamma), False, bool(diagonal))
+    m, gamma = _traced(model, m, gamma)
+    return _run_jit(model, ys, us, int(max_iter), m, gamma, False, bool(diagonal))
 
 
 def em_batch(model, Q0s: Float[Array, "B nv nv"], ys, us=None, **kw) -> EMResult:
@@ -181,7 +199,7 @@ def em_batch(model, Q0s: Float[Array, "B nv nv"], ys, us=None, **kw) -> EMResult
     _check(model, ys, kw.get("max_iter", 50), kw.get("m", 1), kw.get("gamma", 1e-3))
     for i, Q0 in enumerate(jnp.asarray(Q0s)):
         check_spd(f"Q0s[{i}]", Q0)
-    args = (int(kw.get("max_iter", 50)), int(kw.get("m", 1)), float(kw.get("gamma", 1e-3)))
+    m, gamma = _traced(model, kw.get("m", 1), kw.get("gamma", 1e-3))
     diag = bool(kw.get("diagonal", False))
-    run = lambda Q0: _run(with_Q(model, Q0), ys, us, *args, cov, diag)
-    return jax.jit(jax.vmap(run))(jnp.asarray(Q0s))
+    Q0s = jnp.asarray(Q0s, dtype=model.Q.dtype)
+    return _run_batch_jit(model, Q0s, ys, us, int(kw.get("max_iter", 50)), m, gamma, cov, diag)

@@ -10,6 +10,7 @@ improvement of at least ``min_delta`` (relative).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -132,6 +133,13 @@ def run_optimiser(
 _run_optimiser_jit = eqx.filter_jit(run_optimiser)
 
 
+@functools.lru_cache(maxsize=64)
+def _default_optimizer(learning_rate: float) -> optax.GradientTransformation:
+    """``optax.adam(learning_rate)``, one object per step size: its ``init``/``update`` are
+    static (hashed by identity) in the jitted loop, so a fresh one per call would recompile."""
+    return optax.adam(learning_rate)
+
+
 def optimise_Q(
     model: NonlinearGaussianSSM,
     ys,
@@ -178,8 +186,11 @@ def optimise_Q(
     check_positive("learning_rate", learning_rate)
     param = from_matrix(model.Q, kind, trainable)
     loss_fn = make_loss(model, ys, us, objective=objective, output=output, target=target, mask=mask)
-    opt = optax.adam(learning_rate) if optimizer is None else optimizer
+    opt = _default_optimizer(float(learning_rate)) if optimizer is None else optimizer
+    # patience and min_delta as arrays: new values reuse the compiled loop.
+    patience = jnp.asarray(int(patience), jnp.int32)
+    min_delta = jnp.asarray(float(min_delta), param.theta.dtype)
     best, loss, hist, best_k, stopped = _run_optimiser_jit(
-        loss_fn, param, opt, int(steps), int(patience), float(min_delta)
+        loss_fn, param, opt, int(steps), patience, min_delta
     )
     return OptimiseResult(best.matrix(), loss, hist, best_k, stopped)
