@@ -1,26 +1,32 @@
-"""Matplotlib helpers shared by the studies (headless backend, consistent style)."""
+"""Matplotlib helpers shared by the studies.
+
+Figures are plain :class:`matplotlib.figure.Figure` objects drawn without ``pyplot``, so the
+studies work headless and never switch the backend of the caller (a notebook keeps its
+inline backend; ``plt.show()`` there is unaffected).
+"""
 
 from __future__ import annotations
 
 import os
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg", force=False)
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+
+def subplots(nrows: int = 1, ncols: int = 1, figsize=(6.4, 4.8), **kw):
+    """``(fig, axes)`` like ``plt.subplots``, but a free-standing figure."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(nrows, ncols, **kw)
 
 
 def new_figure(w: float = 6.4, h: float = 4.8):
-    fig, ax = plt.subplots(figsize=(w, h))
-    return fig, ax
+    return subplots(figsize=(w, h))
 
 
 def save(fig, path: str) -> str:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 

@@ -777,7 +777,7 @@ def _write(result: dict, out: str) -> list[str]:
 
     ms, mc = result["mountings"], result["monte_carlo"]
     tests = np.array([m["test"] for m in ms])
-    fig, (ax1, ax2) = _plot.plt.subplots(1, 2, figsize=(11, 4))
+    fig, (ax1, ax2) = _plot.subplots(1, 2, figsize=(11, 4))
     w = 0.27
     seed_ang = [m["seed"]["angle_deg"] for m in ms]
     ang_nom = [m["angle_nominal_deg"] for m in ms]
@@ -818,7 +818,7 @@ def _write(result: dict, out: str) -> list[str]:
     p = result["payoff"]
     runs = p["runs"]
     labels = ["nominal"] + [f"cal. {c['test']}" for c in p["calibrated"]] + ["true"]
-    fig, ax = _plot.plt.subplots(figsize=(7.5, 3.8))
+    fig, ax = _plot.subplots(figsize=(7.5, 3.8))
     x = np.arange(len(labels))
     wb = 0.8 / len(runs)
     for k, r in enumerate(runs):

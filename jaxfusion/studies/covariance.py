@@ -157,7 +157,7 @@ def _write(result, out):
     names = [c for c, _, _ in COVS]
     sims = list(result["table"])
     M = np.array([[result["table"][s][c] for c in names] for s in sims])
-    fig, ax = _plot.plt.subplots(figsize=(7, 3.6))
+    fig, ax = _plot.subplots(figsize=(7, 3.6))
     im = ax.imshow(np.log10(M), cmap="viridis_r", aspect="auto")
     for i in range(len(sims)):
         for j in range(len(names)):

@@ -157,7 +157,7 @@ def _write(result, out):
     with open(js, "w", encoding="utf-8") as fh:
         json.dump(ser, fh, indent=2)
     files.append(js)
-    fig, axes = _plot.plt.subplots(1, 3, figsize=(15, 4.2))
+    fig, axes = _plot.subplots(1, 3, figsize=(15, 4.2))
     for ax, (name, curves) in zip(axes, result["curves"].items(), strict=True):
         c = np.asarray(curves, dtype=float)
         best = np.nanmax(c)

@@ -228,7 +228,10 @@ def format_table(result) -> str:
                 f"{r['note']} | – | – | – |"
             )
             continue
-        us = "offline" if r["us_per_step"] is None else f"{r['us_per_step']:.1f}"
+        if r["us_per_step"] is not None:
+            us = f"{r['us_per_step']:.1f}"
+        else:
+            us = "offline" if r["observer"] == "OBS2" else "–"
         rt = "–" if r["realtime_factor"] is None else f"{r['realtime_factor']:.1f}"
         lines.append(
             f"| {r['observer']} | {r['label']} | {'yes' if r['bias'] else 'no'} | "
@@ -253,10 +256,13 @@ def _write(result, out, log, traj, base_p, base_e, curves):
     true = np.asarray(log.tcp)
     # Paths: whole path and a zoom on the corner with the largest true acceleration.
     for bias in sorted({b for (_, b) in curves}):
-        fig, axes = _plot.plt.subplots(1, 2, figsize=(12, 5))
+        fig, axes = _plot.subplots(1, 2, figsize=(12, 5))
         _plot.path_axes(axes[0], log.tcp_ref, mask, traj.start, label="reference")
-        acc = np.linalg.norm(np.asarray(traj.tcp_dd), axis=1) * mask
-        kc = int(np.argmax(acc))
+        # The sharpest corner: largest normal acceleration |v x a| / |v| on the evaluation part.
+        v, a = np.asarray(traj.tcp_d), np.asarray(traj.tcp_dd)
+        speed = np.linalg.norm(v, axis=1)
+        normal = np.abs(v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0]) / np.maximum(speed, 1e-3)
+        kc = int(np.argmax(normal * mask))
         for ax in axes:
             ax.plot(1000 * true[:, 0], 1000 * true[:, 1], color="k", lw=1.5, label="true TCP")
             ax.plot(
@@ -275,7 +281,7 @@ def _write(result, out, log, traj, base_p, base_e, curves):
         axes[0].set_title(f"{result['scenario']}: estimated TCP paths (bias states: {bias})")
         axes[0].legend(fontsize=7, loc="best")
         files.append(_plot.save(fig, os.path.join(out, f"paths_bias{int(bias)}.png")))
-    fig, axes = _plot.plt.subplots(2, 1, figsize=(10, 7), sharex=True)
+    fig, axes = _plot.subplots(2, 1, figsize=(10, 7), sharex=True)
     for i, bias in enumerate((False, True)):
         ax = axes[i]
         ax.semilogy(t, np.maximum(base_e, 1e-4), color="0.5", ls=":", label="motor angles")
