@@ -75,8 +75,8 @@ def _matmul(A, B):
     return jnp.matmul(A, B, precision=jax.lax.Precision.HIGHEST)
 
 
-@jax.custom_jvp
-def _mm_small(A, B):
+@jax.custom_batching.custom_vmap
+def _mm_unrolled(A, B):
     k = A.shape[1]
     if B.ndim == 1:
         out = A[:, 0] * B[0]
@@ -87,6 +87,24 @@ def _mm_small(A, B):
     for i in range(1, k):
         out = out + A[:, i : i + 1] * B[i : i + 1, :]
     return out
+
+
+@_mm_unrolled.def_vmap
+def _mm_unrolled_vmap(axis_size, in_batched, A, B):
+    # Batched (vmap over runs, particles, ...): the elementwise form would turn into strided
+    # slices of (batch, m, k) arrays that XLA:CPU neither vectorises nor fuses well; a batched
+    # matrix product is ~1.5x faster there (measured: vmap of the EKF over 1000 runs).
+    a_b, b_b = in_batched
+    if B.ndim - b_b == 1:  # matrix times vector
+        spec = ("bmk" if a_b else "mk") + "," + ("bk" if b_b else "k") + "->bm"
+    else:
+        spec = ("bmk" if a_b else "mk") + "," + ("bkn" if b_b else "kn") + "->bmn"
+    return jnp.einsum(spec, A, B, precision=jax.lax.Precision.HIGHEST), True
+
+
+@jax.custom_jvp
+def _mm_small(A, B):
+    return _mm_unrolled(A, B)
 
 
 @_mm_small.defjvp

@@ -385,6 +385,7 @@ class OnlineEKF:
         self.state = self.initial_state
         self.nu = None
         self._np_dtype = np.dtype(self.dtype)
+        self._zero_u = np.zeros((0,), self._np_dtype)
         self._compiled = None
         if nu is not None:
             self._compile(int(nu))
@@ -403,7 +404,6 @@ class OnlineEKF:
             lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), self.initial_state
         )
         self._compiled = jax.jit(step).lower(state_spec, spec(ny), spec(nu)).compile()
-        self._zero_u = np.zeros((0,), self._np_dtype)
         self.nu = nu
 
     def _args(self, y, u):

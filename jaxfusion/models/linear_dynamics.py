@@ -67,7 +67,7 @@ def linear_dynamics(
     bias: bool = False,
     *,
     qa0=(0.0, 0.0),
-    jerk_std=(20.0, 20.0),
+    jerk_std=(200.0, 200.0),
     qm_std: float = C.QM_STD,
     acc_std: float = C.ACC_STD,
 ) -> NonlinearGaussianSSM:
@@ -76,7 +76,11 @@ def linear_dynamics(
     Args:
         robot: nominal robot; Ts: sample time [s] ``> 0``; bias: add the four bias states.
         qa0: prior mean of the arm angles (velocity and acceleration zero).
-        jerk_std: std of the jerk disturbance ``v`` [rad/s^3] (``Q = diag(std^2)``).
+        jerk_std: std of the jerk disturbance ``v`` [rad/s^3] (``Q = diag(std^2)``).  The
+            default is large enough for the particle filter (OBS4): with 20 rad/s^3 its
+            particles lose the track on SIM2/SIM3 (the one-step spread of the positions is too
+            small to follow a model error), with 100–200 they follow it (measured: SIM2 PF
+            0.77 mm, EKF 0.79 mm); the EKF's error is the same for 20–200.
         qm_std, acc_std: measurement noise std.
     """
     C.check_common(Ts, "exact", ("exact",), 1)
