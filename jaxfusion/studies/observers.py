@@ -26,7 +26,7 @@ import jax
 import numpy as np
 from tqdm.auto import tqdm
 
-from ..filters import ekf, ekf_init, ekf_step, eks
+from ..filters import ekf, ekf_online, eks
 from ..models import BUILDERS, model_data, motor_angle_tcp, tcp_from_states
 from ..sim import get_scenario, make_trajectory, simulate_jit
 from ..sim.trajectory import default_path
@@ -106,8 +106,10 @@ def online_timing(spec: ObserverSpec, robot, Ts, record, bias, qa0, opts=None, r
     ys, us = model_data(spec.model, robot, Ts, record)
     ys, us = np.asarray(ys), np.asarray(us)
     if spec.estimator == "ekf":
-        state = ekf_init(model)
-        step = lambda s, y, u: ekf_step(model, s, y, u)
+        # The AOT-compiled stepper a robot controller would use (model values frozen).
+        online = ekf_online(model, nu=us.shape[1])
+        state = None
+        step = lambda s, y, u: (s, online.update(y, u))
     elif spec.estimator == "pf":
         from ..filters import pf_init, pf_step
 
