@@ -101,32 +101,46 @@ def run_optimiser(
     min_delta: float,
 ):
     """Pure optimisation loop (``lax.scan``); returns ``(best_param, best_loss, history,
-    best_step, stopped_at)``.  Usable under ``jit`` and ``vmap`` (over ``param``)."""
+    best_step, stopped_at)``.  Usable under ``jit`` and ``vmap`` (over ``param``).
+
+    The optimiser sees the loss divided by its (positive) value at the start, so Adam's
+    ``eps`` does not swamp the tiny gradients of a loss in m^2 (a TCP error of a few µm);
+    the history and the returned loss are unscaled.  The best iterate is the lowest loss
+    seen; ``min_delta`` (relative) only decides what counts as progress for ``patience``.
+    """
     params, static = eqx.partition(param, eqx.is_inexact_array)
-    value_and_grad = jax.value_and_grad(lambda p: loss_fn(eqx.combine(p, static)))
-    opt_state = optimizer.init(params)
+    full = lambda p: loss_fn(eqx.combine(p, static))
     inf = jnp.asarray(jnp.inf, dtype=param.theta.dtype)
+    l0 = jax.lax.stop_gradient(full(params))
+    scale = jnp.where(jnp.isfinite(l0) & (jnp.abs(l0) > 0), jnp.abs(l0), 1.0)
+    value_and_grad = jax.value_and_grad(lambda p: full(p) / scale)
+    opt_state = optimizer.init(params)
 
     def step(carry, k):
-        p, s, best_p, best_l, best_k, stopped = carry
+        p, s, best_p, best_l, best_k, ref_l, ref_k, stopped = carry
         loss, g = value_and_grad(p)
-        loss = jnp.where(jnp.isfinite(loss), loss, inf)
-        bar = jnp.where(jnp.isfinite(best_l), best_l - min_delta * jnp.abs(best_l), inf)
-        improved = loss < bar
-        best_p = jax.tree_util.tree_map(lambda a, b: jnp.where(improved, a, b), p, best_p)
-        best_k = jnp.where(improved, k, best_k)
-        best_l = jnp.where(improved, loss, best_l)
-        stopped = jnp.where((k - best_k > patience) & (stopped == steps), k, stopped)
+        loss = jnp.where(jnp.isfinite(loss), loss * scale, inf)
+        better = loss < best_l
+        best_p = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), p, best_p)
+        best_k = jnp.where(better, k, best_k)
+        best_l = jnp.where(better, loss, best_l)
+        bar = jnp.where(jnp.isfinite(ref_l), ref_l - min_delta * jnp.abs(ref_l), inf)
+        progress = loss < bar
+        ref_l = jnp.where(progress, loss, ref_l)
+        ref_k = jnp.where(progress, k, ref_k)
+        stopped = jnp.where((k - ref_k > patience) & (stopped == steps), k, stopped)
         g = jax.tree_util.tree_map(lambda x: jnp.where(jnp.isfinite(x), x, 0.0), g)
         upd, s_new = optimizer.update(g, s, p)
         p_new = optax.apply_updates(p, upd)
         frozen = stopped < steps
         p = jax.tree_util.tree_map(lambda a, b: jnp.where(frozen, b, a), p_new, p)
         s = jax.tree_util.tree_map(lambda a, b: jnp.where(frozen, b, a), s_new, s)
-        return (p, s, best_p, best_l, best_k, stopped), loss
+        return (p, s, best_p, best_l, best_k, ref_l, ref_k, stopped), loss
 
-    init = (params, opt_state, params, inf, jnp.asarray(0), jnp.asarray(steps))
-    (_, _, best_p, best_l, best_k, stopped), hist = jax.lax.scan(step, init, jnp.arange(steps))
+    zero = jnp.asarray(0)
+    init = (params, opt_state, params, inf, zero, inf, zero, jnp.asarray(steps))
+    carry, hist = jax.lax.scan(step, init, jnp.arange(steps))
+    _, _, best_p, best_l, best_k, _, _, stopped = carry
     return eqx.combine(best_p, static), best_l, hist, best_k, stopped
 
 
