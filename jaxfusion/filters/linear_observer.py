@@ -27,7 +27,8 @@ Model (discrete time, e.g. model 4 discretised with :func:`~jaxfusion.ssm.zoh`):
 
 ``NaN`` entries of ``y_k`` are missing: their innovation components are set to zero (the gain
 is not re-designed).  The same pure step runs in :func:`linear_observer` (``lax.scan``) and
-online (:func:`observer_init` / :func:`observer_step`).
+online (:func:`observer_init` / :func:`observer_step`, or :func:`observer_online`: compiled
+ahead of time with the matrices frozen in, for the lowest latency).
 
 **Pole placement** (:func:`place_poles`) is an offline design step in NumPy (float64), by
 duality: ``L^T`` is the state feedback that places ``eig(F^T - C^T L^T)``.  The algorithm is
@@ -55,11 +56,13 @@ from .._types import Array, Float
 __all__ = [
     "LinearObserver",
     "ObserverState",
+    "OnlineObserver",
     "default_poles",
     "design_observer",
     "linear_observer",
     "observable_dimension",
     "observer_init",
+    "observer_online",
     "observer_step",
     "place_poles",
 ]
@@ -694,3 +697,83 @@ def linear_observer_from_model(
     if not lin:
         raise ValueError("model must be linear in (x, u) for a linear observer (as model 4 is)")
     return design_observer(F, B, C, poles, form=form, x0=x0, D=D, Ts=Ts)
+
+
+# ---------------------------------------------------------------------------------------
+# Ahead-of-time compiled online stepper
+# ---------------------------------------------------------------------------------------
+class OnlineObserver:
+    """A linear observer for a real-time loop: :func:`_step` compiled ahead of time with the
+    matrices frozen in.  Build it with :func:`observer_online`.
+
+    :meth:`step` is pure (``(state, y, u) -> (state, xhat)``); :meth:`update` keeps the state
+    in the object.  Both run the step :func:`linear_observer` scans, so a loop over a record
+    from ``initial_state`` reproduces it.  Changing ``F, B, C, L`` needs a new
+    :func:`observer_online`.
+
+    Attributes:
+        obs: the :class:`LinearObserver`.
+        initial_state: :class:`ObserverState` (``x0``, step 0).
+        state: the current state of :meth:`update`.
+    """
+
+    def __init__(self, obs: LinearObserver):
+        self.obs = _check_obs(obs)
+        dtype = obs.F.dtype
+        self.initial_state = observer_init(obs)
+        self.state = self.initial_state
+        self._np_dtype = np.dtype(dtype)
+        self._zero_u = np.zeros((obs.nu,), self._np_dtype)
+
+        def step(state, y, u):
+            return _step(obs, state, y, u)
+
+        spec = lambda *shape: jax.ShapeDtypeStruct(shape, dtype)  # noqa: E731
+        state_spec = jax.tree_util.tree_map(
+            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), self.initial_state
+        )
+        self._compiled = jax.jit(step).lower(state_spec, spec(obs.ny), spec(obs.nu)).compile()
+
+    def step(
+        self,
+        state: ObserverState,
+        y: Float[Array, " ny"],
+        u: Float[Array, " nu"] | None = None,
+    ) -> tuple[ObserverState, Float[Array, " nx"]]:
+        """One observer step, pure: ``(new_state, xhat (nx,))`` as :func:`observer_step`.
+
+        Args:
+            state: :class:`ObserverState`.
+            y: measurement ``(ny,)`` (NumPy or JAX; ``NaN`` = missing).
+            u: input ``(nu,)`` or ``None`` (zero).
+        """
+        y = np.asarray(y, self._np_dtype)
+        u = self._zero_u if u is None else np.asarray(u, self._np_dtype)
+        if y.shape != (self.obs.ny,):
+            raise ValueError(f"y must have shape ({self.obs.ny},), got {tuple(y.shape)}")
+        if u.shape != (self.obs.nu,):
+            raise ValueError(f"u must have shape ({self.obs.nu},), got {tuple(u.shape)}")
+        return self._compiled(state, y, u)
+
+    def update(self, y: Float[Array, " ny"], u: Float[Array, " nu"] | None = None) -> np.ndarray:
+        """Advance the internal ``state`` by one sample; return ``xhat`` as NumPy."""
+        self.state, xhat = self.step(self.state, y, u)
+        return np.asarray(xhat)
+
+    def reset(self, state: ObserverState | None = None) -> None:
+        """Restart :meth:`update` from ``state`` (default: ``initial_state``)."""
+        self.state = self.initial_state if state is None else state
+
+
+def observer_online(obs: LinearObserver) -> OnlineObserver:
+    """An :class:`OnlineObserver`: the observer step compiled ahead of time
+    (``jax.jit(...).lower(...).compile()``) with ``obs``'s matrices closed over.
+
+    Returns:
+        :class:`OnlineObserver` with ``step(state, y, u) -> (state, xhat)`` (pure) and
+        ``update(y, u) -> xhat`` (state kept inside, NumPy out).
+
+    Raises:
+        ValueError: ``obs`` is not a :class:`LinearObserver`.
+    """
+    return OnlineObserver(obs)

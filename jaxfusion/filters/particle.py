@@ -28,21 +28,45 @@ that fails (``Q`` singular with rounding), the symmetric square root from ``eigh
 * ``"bootstrap"``: :math:`q(w) = \mathcal N(0, I)`, weight increment
   :math:`\log \alpha^i = \log p(y_k \mid x_k^i)`.
 * ``"ekf"`` (default; the optimal proposal :math:`p(x_k \mid x_{k-1}^i, y_k)` approximated by one
-  EKF measurement update per particle, ``vmap``-ed): the prior :math:`\mathcal N(0, I)` of
-  :math:`w^i` is updated with :math:`y_k = h(a^i + B^i w, u_k) + e_k` by
-  :func:`~jaxfusion.filters.measurement_update` (linearised at :math:`w = 0`), giving
-  :math:`q^i = \mathcal N(\mu^i, \Sigma^i)`, :math:`\Sigma^i = L^i L^{i\top}`;
-  :math:`w^i = \mu^i + L^i z^i`, :math:`z^i \sim \mathcal N(0, I)`, and
+  EKF measurement update per particle): the prior :math:`\mathcal N(0, I)` of :math:`w^i` is
+  updated with :math:`y_k = h(a^i + B^i w, u_k) + e_k`, linearised at :math:`w = 0`,
+  :math:`h \approx h^i + H_w^i w` with :math:`H_w^i = \partial h/\partial x\, B^i`, giving
+  :math:`q^i = \mathcal N(\mu^i, \Sigma^i)`.  Because the prior is the identity this needs no
+  Joseph form: with the whitened :math:`\tilde H = L_R^{-1} H_w^i`,
+  :math:`\tilde r = L_R^{-1}(y_k - h^i)`, :math:`\Lambda = (\Sigma^i)^{-1} = I + \tilde H^\top
+  \tilde H` and :math:`\mu^i = \Lambda^{-1} \tilde H^\top \tilde r`.  Sampling is exact and
+  factorisation-light: for ``nw <= ny`` (information form) :math:`\Lambda = L L^\top`,
+  :math:`w^i = L^{-\top}(L^{-1} \tilde H^\top \tilde r + z^i)`; for ``nw > ny``
+  (perturbation form) :math:`S = I + \tilde H \tilde H^\top` (``ny x ny``),
+  :math:`w^i = z^i + \tilde H^\top S^{-1} (\tilde r - e^i - \tilde H z^i)` with
+  :math:`z^i \sim \mathcal N(0, I_{n_w})`, :math:`e^i \sim \mathcal N(0, I_{n_y})` — a draw
+  from :math:`\mathcal N(\mu^i, I - \tilde H^\top S^{-1} \tilde H)` without a square root of
+  :math:`\Sigma^i`, and :math:`\log\det\Sigma^i = -\log\det S`.  The weight increment is
 
   .. math::
 
       \log \alpha^i = \log p(y_k \mid x_k^i) + \log \mathcal N(w^i; 0, I)
                       - \log q^i(w^i)
-                    = \log p(y_k \mid x_k^i) - \tfrac12 \|w^i\|^2 + \tfrac12 \|z^i\|^2
-                      + \textstyle\sum_j \log L^i_{jj}.
+                    = \log p(y_k \mid x_k^i) - \tfrac12 \|w^i\|^2
+                      + \tfrac12 (w^i - \mu^i)^\top \Lambda (w^i - \mu^i)
+                      + \tfrac12 \log\det \Sigma^i .
 
   On a linear Gaussian model this *is* the optimal proposal and :math:`\alpha^i` equals
-  :math:`p(y_k \mid x_{k-1}^i)`, independent of the sample drawn.
+  :math:`p(y_k \mid x_{k-1}^i)`, independent of the sample drawn.  Where ``h`` is linearised
+  (``linearise_at``):
+
+  - ``"particles"`` (default, the textbook EKF proposal): at every :math:`a^i`, Jacobians by
+    forward mode along the ``nw`` columns of :math:`B^i` (or ``h``'s own
+    ``value_and_jacobian``), ``vmap``-ed; the per-particle algebra is written out entry by
+    entry so that it runs as a few fused loops over the particles.  Cost: ``h`` and ``nw``
+    tangents per particle, plus one more ``h`` for the weights.
+  - ``"mean"``: once, at the weighted mean :math:`\bar a` of the :math:`a^i`:
+    :math:`h^i = h(\bar a) + H (a^i - \bar a)`, one :math:`H`, so one ``(nw, nw)``
+    factorisation and gain serve every particle.  Cost: about a bootstrap filter's (one ``h``
+    per particle, for the weights).  The filter stays exact (the weights use the exact
+    ``h``); only the proposal is less tailored when the cloud is wide compared with the
+    curvature of ``h``.  For model 2 on the SIM records (a cloud of ~1e-5 rad) it is as
+    efficient as ``"particles"`` (same ESS and TCP error) at a third of the cost.
 
 **Weights and likelihood.**  With normalised log-weights :math:`\log W_{k-1}^i` carried from the
 previous step (uniform after resampling, and at ``k = 0``),
@@ -73,7 +97,8 @@ covariance overflows; the means, ESS and log-likelihood stay finite.)
 weights it with ``y_k``, resamples, and then evaluates :math:`a^i = f(x_k^i, u_k)` for the next
 step, so :func:`pf_step` takes ``(y_k, u_k)`` exactly as :func:`~jaxfusion.filters.ekf_step`.
 The same pure step runs in the :func:`particle_filter` scan and online (:func:`pf_init`,
-:func:`pf_step`).  PRNG keys are explicit; the same key gives the same result.
+:func:`pf_step`, or :func:`pf_online`: compiled ahead of time with the model frozen in, the
+lowest latency in a robot loop).  PRNG keys are explicit; the same key gives the same result.
 
 The particle filter is not meant to be differentiated (resampling is discontinuous).
 """
@@ -91,16 +116,18 @@ import numpy as np
 
 from .._types import Array, Float, PRNGKeyArray
 from ..ssm import NonlinearGaussianSSM
-from ._core import measurement_update
+from ._core import measurement_update, value_and_jacobian
 from .ekf import _check_output_shapes, _dtype, _prepare
-from .resampling import SCHEMES, normalise_log_weights
+from .resampling import SCHEMES, ancestors_normalised, normalise_log_weights
 
 __all__ = [
     "LOG_LIKELIHOOD_FLOOR",
+    "OnlinePF",
     "ParticleFilterResult",
     "ParticleFilterState",
     "particle_filter",
     "pf_init",
+    "pf_online",
     "pf_step",
 ]
 
@@ -108,6 +135,7 @@ LOG_LIKELIHOOD_FLOOR = -1e30
 """Lower bound of each step's log-likelihood increment (used when every weight underflows)."""
 
 PROPOSALS = ("ekf", "bootstrap")
+LINEARISE_AT = ("particles", "mean")
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -159,9 +187,11 @@ class ParticleFilterState(NamedTuple):
 # ---------------------------------------------------------------------------------------
 # Validation
 # ---------------------------------------------------------------------------------------
-def _check_options(proposal, resampling, ess_threshold) -> float:
+def _check_options(proposal, resampling, ess_threshold, linearise_at="particles") -> float:
     if not isinstance(proposal, str) or proposal not in PROPOSALS:
         raise ValueError(f"proposal must be one of {PROPOSALS}, got {proposal!r}")
+    if not isinstance(linearise_at, str) or linearise_at not in LINEARISE_AT:
+        raise ValueError(f"linearise_at must be one of {LINEARISE_AT}, got {linearise_at!r}")
     if not isinstance(resampling, str) or resampling not in SCHEMES:
         raise ValueError(f"resampling must be one of {tuple(SCHEMES)}, got {resampling!r}")
     if isinstance(ess_threshold, jax.core.Tracer):
@@ -225,43 +255,246 @@ def _factors(model: NonlinearGaussianSSM):
     return jnp.linalg.cholesky(model.P0), _psd_factor(model.Q)
 
 
+# ---------------------------------------------------------------------------------------
+# Measurement whitening and the log-likelihood of the particles
+# ---------------------------------------------------------------------------------------
+class _Whitener(NamedTuple):
+    """``W = L_R^{-1}`` for the masked ``R`` (missing components: unit variance, decoupled;
+    as in :func:`~jaxfusion.filters.measurement_update`) and the constant
+    ``-log det L_R - n_obs/2 log 2 pi`` of ``log N(y; hx, R)``."""
+
+    observed: Array
+    W: Float[Array, "ny ny"]
+    const: Float[Array, ""]
+
+
+def _whitener(y: Float[Array, " ny"], R: Float[Array, "ny ny"]) -> _Whitener:
+    observed = ~jnp.isnan(y)
+    o = observed.astype(R.dtype)
+    Rm = R * (o[:, None] * o[None, :]) + jnp.diag(1 - o)
+    LR = jnp.linalg.cholesky(Rm)
+    W = jsl.solve_triangular(LR, jnp.eye(R.shape[0], dtype=R.dtype), lower=True)
+    const = -jnp.sum(jnp.log(jnp.diagonal(LR))) - 0.5 * _LOG_2PI * jnp.sum(o)
+    return _Whitener(observed, W, const)
+
+
+def _mm(A: Array, B: Array) -> Array:
+    """``A @ B`` in full precision.  A plain product on purpose: it materialises its result,
+    whereas written elementwise XLA fuses it into (and recomputes it inside) the model's ``h``
+    (measured: slower)."""
+    return jnp.matmul(A, B, precision=jax.lax.Precision.HIGHEST)
+
+
+def _residuals(wh: _Whitener, y: Float[Array, " ny"], hx: Float[Array, "... ny"]) -> Array:
+    """``y - hx`` with missing components set to zero, ``(..., ny)``."""
+    return jnp.where(wh.observed, jnp.where(wh.observed, y, 0) - hx, 0)
+
+
 def _log_lik_batch(
-    hx: Float[Array, "n ny"], y: Float[Array, " ny"], R: Float[Array, "ny ny"]
+    hx: Float[Array, "n ny"], y: Float[Array, " ny"], R: Float[Array, "ny ny"], wh=None
 ) -> Float[Array, " n"]:
     r"""``log N(y; hx^i, R)`` for every row of ``hx``, over the observed (non-NaN) entries.
 
     Missing entries are removed exactly as in :func:`~jaxfusion.filters.measurement_update`
-    (zero residual, unit variance decoupled from the rest, no ``2 pi`` term).  One Cholesky
-    factor of the masked ``R`` is shared by all particles.
+    (zero residual, unit variance decoupled from the rest, no ``2 pi`` term).  One whitening
+    matrix ``L_R^{-1}`` of the masked ``R`` is shared by all particles (``wh``, if given).
     """
-    observed = ~jnp.isnan(y)
-    o = observed.astype(hx.dtype)
-    Rm = R * (o[:, None] * o[None, :]) + jnp.diag(1 - o)
-    LR = jnp.linalg.cholesky(Rm)
-    r = jnp.where(observed, jnp.where(observed, y, 0) - hx, 0)  # (n, ny)
-    z = jsl.solve_triangular(LR, r.T, lower=True)  # (ny, n)
-    const = -jnp.sum(jnp.log(jnp.diagonal(LR))) - 0.5 * _LOG_2PI * jnp.sum(o)
-    return -0.5 * jnp.sum(z * z, axis=0) + const
+    wh = _whitener(y, R) if wh is None else wh
+    z = _mm(_residuals(wh, y, hx), wh.W.T)
+    return -0.5 * jnp.sum(z * z, axis=-1) + wh.const
 
 
 def _affine(a, B, w):
     """``a^i + B^i w^i`` for shared ``B (nx, nw)`` or per-particle ``B (n, nx, nw)``."""
     if B.ndim == 2:
-        return a + w @ B.T
-    return a + jnp.einsum("nij,nj->ni", B, w)
+        return a + _mm(w, B.T)
+    return a + jnp.sum(B * w[:, None, :], axis=-1)
 
 
-def _propose(model, proposal, a, B, key, y, u, R):
-    """Sample ``x^i = a^i + B^i w^i`` from the proposal; return ``(x (n, nx), log alpha (n,))``."""
+# ---------------------------------------------------------------------------------------
+# The EKF proposal in noise coordinates
+# ---------------------------------------------------------------------------------------
+def _noise_jacobian(h, a: Float[Array, " nx"], B: Float[Array, "nx nw"], u):
+    """``(h(a, u), H_w)`` with ``H_w = dh/dx(a) B``, the Jacobian in noise coordinates.
+
+    Forward mode along the ``nw`` columns of ``B`` (cheaper than ``nx`` directions when
+    ``nw < nx``), unless ``h`` brings its own ``value_and_jacobian`` (then ``H B``) or
+    ``nw >= nx``.
+    """
+    nx, nw = B.shape
+    if getattr(h, "value_and_jacobian", None) is not None or nw >= nx:
+        hx, H = value_and_jacobian(h, a, u)
+        return hx, _mm(H, B)
+    zero = jnp.zeros((nw,), a.dtype)
+    return value_and_jacobian(lambda w, u: h(a + B @ w, u), zero, u)
+
+
+def _shared_gaussian(Hw: Float[Array, "ny nw"], r: Float[Array, "n ny"], z, wh: _Whitener):
+    r"""The EKF proposal with one Jacobian ``H_w`` for all particles (per-particle ``r``).
+
+    With the whitened ``\tilde H = W H_w``: ``Lambda = I + \tilde H^T \tilde H = L L^T``,
+    ``mu^i = Lambda^{-1} \tilde H^T W r^i``, ``w^i = mu^i + L^{-T} z^i`` and
+    ``corr^i = ||z^i||^2/2 - ||w^i||^2/2 - sum log L_jj``; the ``(nw, nw)`` factorisation and
+    the gain are computed once, the per-particle work is two small products.
+    """
+    Ht = wh.W @ Hw
+    nw = Hw.shape[1]
+    eye = jnp.eye(nw, dtype=Hw.dtype)
+    L = jnp.linalg.cholesky(eye + Ht.T @ Ht)
+    Lit = jsl.solve_triangular(L, eye, lower=True).T  # L^{-T}
+    gain = Lit @ (Lit.T @ (Ht.T @ wh.W))  # Lambda^{-1} H~^T W, (nw, ny)
+    w = _mm(r, gain.T) + _mm(z, Lit.T)
+    corr = 0.5 * jnp.sum(z * z, -1) - 0.5 * jnp.sum(w * w, -1) - jnp.sum(jnp.log(jnp.diag(L)))
+    return w, corr
+
+
+_UNROLL_MAX = 8  # per-particle algebra written out up to min(ny, nw) = 8
+
+
+# Per-particle Jacobians: the small dense algebra on "entry lists", a matrix being a nested
+# list of its entries, each an (n,) array (one value per particle).  Written out like this
+# (ny, nw are small), every product, factorisation and solve of the n per-particle updates is
+# elementwise: XLA fuses them into a few loops over the particles instead of n tiny matrix
+# kernels each.
+def _chol_entries(S: list) -> tuple[list, list, list]:
+    """Cholesky ``S = L L^T`` of a small SPD matrix given as entries ``S[i][j]``.
+
+    Returns ``(L, inv_d, log_d)``: ``L[i][j]`` for ``j <= i``, ``inv_d[j] = 1 / L_jj`` (one
+    ``rsqrt`` per pivot) and ``log_d[j] = log L_jj^2`` (so ``sum(log_d) = log det S``).
+    """
+    n = len(S)
+    L = [[None] * n for _ in range(n)]
+    inv_d, log_d = [], []
+    for j in range(n):
+        d = S[j][j]
+        for k in range(j):
+            d = d - L[j][k] * L[j][k]
+        rs = jax.lax.rsqrt(d)
+        L[j][j] = d * rs
+        inv_d.append(rs)
+        log_d.append(jnp.log(d))
+        for i in range(j + 1, n):
+            t = S[i][j]
+            for k in range(j):
+                t = t - L[i][k] * L[j][k]
+            L[i][j] = t * rs
+    return L, inv_d, log_d
+
+
+def _forward(L: list, inv_d: list, b: list) -> list:
+    """``L^{-1} b`` (forward substitution) on entry lists."""
+    out = []
+    for i, bi in enumerate(b):
+        for k in range(i):
+            bi = bi - L[i][k] * out[k]
+        out.append(bi * inv_d[i])
+    return out
+
+
+def _backward(L: list, inv_d: list, b: list) -> list:
+    """``L^{-T} b`` (back substitution) on entry lists."""
+    n = len(b)
+    out = [None] * n
+    for i in reversed(range(n)):
+        bi = b[i]
+        for k in range(i + 1, n):
+            bi = bi - L[k][i] * out[k]
+        out[i] = bi * inv_d[i]
+    return out
+
+
+def _batched_gaussian(Hw: list, r: list, z: list, e: list | None):
+    r"""The EKF proposal with one Jacobian per particle, in whitened noise coordinates.
+
+    ``Hw[k][j]`` and ``r[k]`` are the whitened ``W H_w^i`` and ``W r^i`` (entries ``(n,)``),
+    ``z[j]`` standard normal draws.  Posterior ``N(mu, Sigma)``,
+    ``Lambda = Sigma^{-1} = I + H_w^T H_w``, ``mu = Sigma H_w^T r``:
+
+    * information form (``e is None``, used when ``nw <= ny``): ``Lambda = L L^T``
+      (``nw x nw``), ``w = L^{-T} (L^{-1} H_w^T r + z)``;
+    * perturbation form (``e[k]`` extra standard normals, used when ``nw > ny``): with
+      ``S = I + H_w H_w^T = L L^T`` (``ny x ny``) and ``K = H_w^T S^{-1}``,
+      ``w = z + K (r - e - H_w z)``, an exact draw from ``N(mu, I - K H_w)`` that needs no
+      square root of ``Sigma``; ``log det Sigma = -log det S``.
+
+    Returns ``(w (list of nw rows), corr)`` with ``corr = log N(w; 0, I) - log N(w; mu, Sigma)
+    = -||w||^2/2 + (w - mu)^T Lambda (w - mu)/2 + log det(Sigma)/2``.
+    """
+    ny, nw = len(r), len(z)
+    sq = lambda v: sum(vi * vi for vi in v)  # noqa: E731
+    if e is None:
+        lam = [
+            [float(i == j) + sum(Hw[k][i] * Hw[k][j] for k in range(ny)) for j in range(nw)]
+            for i in range(nw)
+        ]
+        L, inv_d, log_d = _chol_entries(lam)
+        c = _forward(L, inv_d, [sum(Hw[k][i] * r[k] for k in range(ny)) for i in range(nw)])
+        w = _backward(L, inv_d, [c[i] + z[i] for i in range(nw)])
+        # (w - mu)^T Lambda (w - mu) = ||z||^2
+        return w, 0.5 * sq(z) - 0.5 * sq(w) - 0.5 * sum(log_d)
+    S = [
+        [float(k == m) + sum(Hw[k][j] * Hw[m][j] for j in range(nw)) for m in range(ny)]
+        for k in range(ny)
+    ]
+    L, inv_d, log_d = _chol_entries(S)
+    g = [sum(Hw[k][j] * z[j] for j in range(nw)) + e[k] for k in range(ny)]
+    p = _backward(L, inv_d, _forward(L, inv_d, r))  # S^{-1} r
+    q = _backward(L, inv_d, _forward(L, inv_d, g))  # S^{-1} (H_w z + e)
+    d = [z[j] - sum(Hw[k][j] * q[k] for k in range(ny)) for j in range(nw)]  # w - mu
+    w = [sum(Hw[k][j] * p[k] for k in range(ny)) + d[j] for j in range(nw)]
+    Hd = [sum(Hw[k][j] * d[j] for j in range(nw)) for k in range(ny)]
+    return w, -0.5 * sq(w) + 0.5 * (sq(d) + sq(Hd)) - 0.5 * sum(log_d)
+
+
+def _propose_ekf(model, a, B, key, y, u, R, log_w, shared_a: bool, linearise_at: str):
+    """EKF proposal in noise coordinates (module docstring); ``(x (n, nx), log alpha (n,))``.
+
+    ``shared_a``: every ``a^i`` is the same point (the prior at ``k = 0``), so one
+    linearisation there is the per-particle one, exactly.
+    """
+    n = a.shape[0]
+    nw = B.shape[-1]
+    ny = y.shape[0]
+    dtype = a.dtype
+    wh = _whitener(y, R)
+    h_batch = jax.vmap(model.h, in_axes=(0, None))
+    if shared_a:
+        hx, Hw = _noise_jacobian(model.h, a[0], B, u)  # B is shared at k = 0
+    elif linearise_at == "mean":
+        # h(a^i) ~ h(abar) + H (a^i - abar): one Jacobian and one value for the cloud
+        abar = _mm(jnp.exp(log_w), a)
+        h0, H = value_and_jacobian(model.h, abar, u)
+        hx = h0 + _mm(a - abar, H.T)
+        Hw = _mm(H, B) if B.ndim == 2 else jnp.sum(H[None, :, :, None] * B[:, None], axis=2)
+    else:
+        B_axis = None if B.ndim == 2 else 0
+        hx, Hw = jax.vmap(_noise_jacobian, in_axes=(None, 0, B_axis, None))(model.h, a, B, u)
+    Hw = jnp.where(wh.observed[:, None], Hw, 0)  # missing rows removed, (ny, nw) or (n, ny, nw)
+    r = jnp.broadcast_to(_residuals(wh, y, hx), (n, ny))
+    if Hw.ndim == 2:  # one Jacobian for all particles
+        z = jax.random.normal(key, (nw, n), dtype).T  # (nw, n): the fast layout on CPU
+        w, corr = _shared_gaussian(Hw, r, z, wh)
+    else:
+        Ht = jnp.sum(wh.W[None, :, :, None] * Hw[:, None, :, :], axis=2)  # W H_w^i
+        rt = _mm(r, wh.W.T)
+        ze = jax.random.normal(key, (nw + (ny if nw > ny else 0), n), dtype)
+        w, corr = _batched_gaussian(
+            [[Ht[:, k, j] for j in range(nw)] for k in range(ny)],
+            [rt[:, k] for k in range(ny)],
+            [ze[j] for j in range(nw)],
+            [ze[nw + k] for k in range(ny)] if nw > ny else None,
+        )
+        w = jnp.stack(w, axis=-1)
+    x = _affine(a, B, w)
+    return x, _log_lik_batch(h_batch(x, u), y, R, wh) + corr
+
+
+def _propose_dense(model, a, B, key, y, u, R):
+    """Per-particle EKF proposal for large ``ny`` and ``nw`` (more than ``_UNROLL_MAX``): one
+    :func:`~jaxfusion.filters.measurement_update` of ``N(0, I)`` per particle (``vmap``)."""
     n = a.shape[0]
     nw = B.shape[-1]
     z = jax.random.normal(key, (n, nw), dtype=a.dtype)
-    h_batch = jax.vmap(model.h, in_axes=(0, None))
-
-    if proposal == "bootstrap":
-        x = _affine(a, B, z)
-        return x, _log_lik_batch(h_batch(x, u), y, R)
-
     eye = jnp.eye(nw, dtype=a.dtype)
     zero = jnp.zeros((nw,), dtype=a.dtype)
 
@@ -278,7 +511,28 @@ def _propose(model, proposal, a, B, key, y, u, R):
 
     w, corr = jax.vmap(one, in_axes=(0, 0 if B.ndim == 3 else None, 0))(a, B, z)
     x = _affine(a, B, w)
-    return x, _log_lik_batch(h_batch(x, u), y, R) + corr
+    return x, _log_lik_batch(jax.vmap(model.h, in_axes=(0, None))(x, u), y, R) + corr
+
+
+def _propose(
+    model, proposal, a, B, key, y, u, R, log_w=None, shared_a=False, linearise_at="particles"
+):
+    """Sample ``x^i = a^i + B^i w^i`` from the proposal; return ``(x (n, nx), log alpha (n,))``.
+
+    ``log_w``: normalised log-weights of the particles behind ``a`` (for ``linearise_at =
+    "mean"``); ``shared_a``: all ``a^i`` equal (the prior at ``k = 0``).
+    """
+    n = a.shape[0]
+    if proposal == "bootstrap":
+        z = jax.random.normal(key, (B.shape[-1], n), dtype=a.dtype).T
+        x = _affine(a, B, z)
+        return x, _log_lik_batch(jax.vmap(model.h, in_axes=(0, None))(x, u), y, R)
+    per_particle = linearise_at == "particles" and not shared_a
+    if per_particle and min(B.shape[-1], y.shape[0]) > _UNROLL_MAX:
+        return _propose_dense(model, a, B, key, y, u, R)
+    if log_w is None:
+        log_w = jnp.full((n,), -math.log(n), a.dtype)
+    return _propose_ekf(model, a, B, key, y, u, R, log_w, shared_a, linearise_at)
 
 
 def _noise_factor(model: NonlinearGaussianSSM, particles: Float[Array, "n nx"]) -> Array:
@@ -294,11 +548,11 @@ def _noise_factor(model: NonlinearGaussianSSM, particles: Float[Array, "n nx"]) 
         return jax.vmap(model.noise_map)(particles)
 
 
-def _weighted_moments(x: Float[Array, "n nx"], log_W: Float[Array, " n"]):
-    W = jnp.exp(log_W)
-    mean = W @ x
+def _weighted_moments(x: Float[Array, "n nx"], W: Float[Array, " n"]):
+    """Mean and covariance of the particles ``x`` with normalised weights ``W`` (two-pass)."""
+    mean = _mm(W, x)
     d = x - mean
-    cov = (d * W[:, None]).T @ d
+    cov = _mm((d * W[:, None]).T, d)
     return mean, 0.5 * (cov + cov.T)
 
 
@@ -311,6 +565,7 @@ def _step(
     proposal: str,
     resampling: str,
     ess_threshold: float,
+    linearise_at: str = "particles",
 ):
     """One particle-filter step for sample ``k = state.step`` (see the module docstring).
 
@@ -320,7 +575,8 @@ def _step(
         state: :class:`ParticleFilterState` after sample ``k - 1``.
         y: measurement ``(ny,)`` (``NaN`` = missing).
         u: input ``(nu,)`` (``nu`` may be 0).
-        proposal, resampling, ess_threshold: static options (validated by the caller).
+        proposal, resampling, ess_threshold, linearise_at: static options (validated by the
+            caller).
 
     Returns:
         ``(new_state, (mean (nx,), cov (nx, nx), ess (), resampled ()))``.
@@ -332,14 +588,25 @@ def _step(
 
     def from_prior(state):
         a = jnp.broadcast_to(model.m0, (n, nx))
-        return _propose(model, proposal, a, L0, k_prop, y, u, R)
+        return _propose(model, proposal, a, L0, k_prop, y, u, R, shared_a=True)
 
     def from_transition(state):
         if model.G is None:
             B = S
         else:
             B = _noise_factor(model, state.particles) @ S
-        return _propose(model, proposal, state.predicted, B, k_prop, y, u, R)
+        return _propose(
+            model,
+            proposal,
+            state.predicted,
+            B,
+            k_prop,
+            y,
+            u,
+            R,
+            state.log_weights,
+            linearise_at=linearise_at,
+        )
 
     dtype = state.log_weights.dtype
 
@@ -351,10 +618,9 @@ def _step(
     log_W, log_sum = normalise_log_weights(state.log_weights + log_alpha)
     floor = jnp.asarray(LOG_LIKELIHOOD_FLOOR, log_W.dtype)
     ll_inc = jnp.maximum(jnp.where(jnp.isnan(log_sum), floor, log_sum), floor)
-    mean, cov = _weighted_moments(x, log_W)
-    ess = jnp.exp(-jax.nn.logsumexp(2.0 * log_W))
-
-    scheme = SCHEMES[resampling]
+    W = jnp.exp(log_W)
+    mean, cov = _weighted_moments(x, W)
+    ess = 1.0 / jnp.sum(W * W)
     if ess_threshold >= 1.0:
         do_res = jnp.asarray(True)
     elif ess_threshold <= 0.0:
@@ -366,9 +632,9 @@ def _step(
     else:
         idx = jax.lax.cond(
             do_res,
-            lambda lw: scheme(k_res, lw, n),
-            lambda lw: jnp.arange(n, dtype=jnp.int32),
-            log_W,
+            lambda W: ancestors_normalised(resampling, k_res, W, n),
+            lambda W: jnp.arange(n, dtype=jnp.int32),
+            W,
         )
         x_new = x[idx]
         uniform = jnp.full_like(log_W, -math.log(n))
@@ -404,7 +670,7 @@ def _init(model: NonlinearGaussianSSM, key, n: int) -> ParticleFilterState:
 
 
 @eqx.filter_jit
-def _pf_jit(model, ys, us, key, num_particles, proposal, resampling, ess_threshold):
+def _pf_jit(model, ys, us, key, num_particles, proposal, resampling, ess_threshold, linearise_at):
     model = model.astype(_dtype(model))
     dtype = model.m0.dtype
     N = ys.shape[0]
@@ -416,7 +682,7 @@ def _pf_jit(model, ys, us, key, num_particles, proposal, resampling, ess_thresho
         y, u = inputs
         if u is None:
             u = jnp.zeros((0,), dtype)
-        return _step(model, factors, state, y, u, proposal, resampling, ess_threshold)
+        return _step(model, factors, state, y, u, proposal, resampling, ess_threshold, linearise_at)
 
     final, (means, covs, ess, res) = jax.lax.scan(
         step, _init(model, key, num_particles), (ys, us), length=N
@@ -436,6 +702,7 @@ def particle_filter(
     proposal: str = "ekf",
     resampling: str = "systematic",
     ess_threshold: float = 0.5,
+    linearise_at: str = "particles",
 ) -> ParticleFilterResult:
     r"""Particle filter over ``N`` samples (OBS4; maths in the module docstring).
 
@@ -450,6 +717,9 @@ def particle_filter(
         resampling: ``"systematic"``, ``"stratified"`` or ``"multinomial"``.
         ess_threshold: resample when ``ESS < ess_threshold * n``; in ``[0, 1]`` (``1``: every
             step, ``0``: never).
+        linearise_at: where the EKF proposal linearises ``h``: ``"particles"`` (at every
+            particle's predicted mean) or ``"mean"`` (once, at the cloud's weighted mean; about
+            the bootstrap's cost).  Ignored by ``"bootstrap"``.
 
     Returns:
         :class:`ParticleFilterResult` with ``means (N, nx)``, ``covs (N, nx, nx)`` (weighted,
@@ -457,20 +727,22 @@ def particle_filter(
         ``resampled (N,)``.
 
     Raises:
-        ValueError: naming the argument: ``num_particles < 1``, an unknown ``proposal`` or
-            ``resampling``, ``ess_threshold`` outside ``[0, 1]``, a malformed ``key``, and the
-            shape/value errors of :func:`~jaxfusion.filters.ekf` for ``model``, ``ys``, ``us``.
+        ValueError: naming the argument: ``num_particles < 1``, an unknown ``proposal``,
+            ``resampling`` or ``linearise_at``, ``ess_threshold`` outside ``[0, 1]``, a
+            malformed ``key``, and the shape/value errors of :func:`~jaxfusion.filters.ekf`
+            for ``model``, ``ys``, ``us``.
 
     Jitted internally; works under ``jit`` and ``vmap`` (e.g. over keys).  Cost per step is
-    ``O(n)`` model evaluations (plus an ``O(n log n)`` resampling); the EKF proposal adds one
-    Jacobian of ``h`` and small ``(nw, nw)`` factorisations per particle.
+    ``O(n)`` model evaluations (plus an ``O(n log n)`` resampling); the EKF proposal with
+    ``linearise_at="particles"`` adds ``nw`` tangents of ``h`` and small factorisations per
+    particle.
     """
     n = _check_num_particles(num_particles)
-    thr = _check_options(proposal, resampling, ess_threshold)
+    thr = _check_options(proposal, resampling, ess_threshold, linearise_at)
     key = _check_key(key)
     model = _check_model(model)
     model, ys, us, _, _ = _prepare(model, ys, us, None, None)
-    return _pf_jit(model, ys, us, key, n, proposal, resampling, thr)
+    return _pf_jit(model, ys, us, key, n, proposal, resampling, thr, linearise_at)
 
 
 def pf_init(
@@ -501,6 +773,7 @@ def pf_step(
     proposal: str = "ekf",
     resampling: str = "systematic",
     ess_threshold: float = 0.5,
+    linearise_at: str = "particles",
 ) -> tuple[ParticleFilterState, Float[Array, " nx"], Float[Array, "nx nx"]]:
     """One online particle-filter step (jitted; the same step :func:`particle_filter` scans).
 
@@ -513,18 +786,18 @@ def pf_step(
         state: :class:`ParticleFilterState` from :func:`pf_init` or the previous call.
         y: measurement ``(ny,)``.
         u: input ``(nu,)`` or ``None``.
-        proposal, resampling, ess_threshold: as in :func:`particle_filter`.
+        proposal, resampling, ess_threshold, linearise_at: as in :func:`particle_filter`.
 
     Returns:
         ``(new_state, mean (nx,), cov (nx, nx))`` of ``p(x_k | y_0..y_k)``; ``new_state``
         also holds ``ess``, ``resampled`` and the accumulated ``log_likelihood``.
     """
-    thr = _check_options(proposal, resampling, ess_threshold)
-    return _pf_step_jit(model, state, y, u, proposal, resampling, thr)
+    thr = _check_options(proposal, resampling, ess_threshold, linearise_at)
+    return _pf_step_jit(model, state, y, u, proposal, resampling, thr, linearise_at)
 
 
 @eqx.filter_jit
-def _pf_step_jit(model, state, y, u, proposal, resampling, ess_threshold):
+def _pf_step_jit(model, state, y, u, proposal, resampling, ess_threshold, linearise_at):
     model = model.astype(_dtype(model))
     dtype = model.m0.dtype
     ny = model.ny
@@ -553,6 +826,186 @@ def _pf_step_jit(model, state, y, u, proposal, resampling, ess_threshold):
         step=jnp.asarray(state.step, jnp.int32),
     )
     new, (mean, cov, _, _) = _step(
-        model, _factors(model), state, y.astype(dtype), u, proposal, resampling, ess_threshold
+        model,
+        _factors(model),
+        state,
+        y.astype(dtype),
+        u,
+        proposal,
+        resampling,
+        ess_threshold,
+        linearise_at,
     )
     return new, mean, cov
+
+
+# ---------------------------------------------------------------------------------------
+# Ahead-of-time compiled online stepper
+# ---------------------------------------------------------------------------------------
+class OnlinePF:
+    """A particle filter for a real-time loop: :func:`_step` compiled ahead of time with the
+    model frozen in.  Build it with :func:`pf_online`.
+
+    :meth:`step` is pure (``(state, y, u) -> (state, mean, cov)``, the state holds the PRNG
+    key); :meth:`update` keeps the state in the object.  Both run the same step as
+    :func:`particle_filter`, so a loop over a record from ``initial_state`` reproduces the scan
+    at the same key.
+
+    Trade-off (as :class:`~jaxfusion.filters.OnlineEKF`): the model's arrays and the options are
+    constants of the executable, so only ``state, y, u`` cross into it per call; changing a
+    value needs a new :func:`pf_online`.
+
+    Attributes:
+        model: the model, cast to the working ``dtype``.
+        dtype: working floating dtype.
+        num_particles: ``n``.
+        initial_state: :class:`ParticleFilterState` before the first sample.
+        state: the current state of :meth:`update` (starts at ``initial_state``).
+        nu: input size the step was compiled for (``None`` until the first call if not given).
+    """
+
+    def __init__(
+        self,
+        model: NonlinearGaussianSSM,
+        key: PRNGKeyArray,
+        num_particles: int,
+        *,
+        proposal: str = "ekf",
+        resampling: str = "systematic",
+        ess_threshold: float = 0.5,
+        linearise_at: str = "particles",
+        dtype=None,
+        nu: int | None = None,
+    ):
+        n = _check_num_particles(num_particles)
+        self._options = (
+            proposal,
+            resampling,
+            _check_options(proposal, resampling, ess_threshold, linearise_at),
+            linearise_at,
+        )
+        key = _check_key(key)
+        model = _check_model(model)
+        self.dtype = jnp.dtype(_dtype(model) if dtype is None else dtype)
+        if not jnp.issubdtype(self.dtype, jnp.floating):
+            raise ValueError(f"dtype must be a floating dtype, got {self.dtype}")
+        self.model = model.astype(self.dtype)
+        self.num_particles = n
+        self.initial_state = _init(self.model, key, n)
+        self.state = self.initial_state
+        self.nu = None
+        self._np_dtype = np.dtype(self.dtype)
+        self._zero_u = np.zeros((0,), self._np_dtype)
+        self._compiled = None
+        if nu is not None:
+            self._compile(int(nu))
+
+    def _compile(self, nu: int) -> None:
+        if nu < 0:
+            raise ValueError(f"nu must be >= 0, got {nu}")
+        model, dtype, ny = self.model, self.dtype, self.model.ny
+        _check_output_shapes(model, model.m0, jnp.zeros((nu,), dtype))
+        factors = _factors(model)  # concrete (computed here, once): constants of the step
+        proposal, resampling, thr, linearise_at = self._options
+
+        def step(state, y, u):
+            new, (mean, cov, _, _) = _step(
+                model, factors, state, y, u, proposal, resampling, thr, linearise_at
+            )
+            return new, mean, cov
+
+        spec = lambda *shape: jax.ShapeDtypeStruct(shape, dtype)  # noqa: E731
+        state_spec = jax.tree_util.tree_map(
+            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), self.initial_state
+        )
+        self._compiled = jax.jit(step).lower(state_spec, spec(ny), spec(nu)).compile()
+        self.nu = nu
+
+    def _args(self, y, u):
+        y = np.asarray(y, self._np_dtype)
+        u = self._zero_u if u is None and self.nu in (None, 0) else np.asarray(u, self._np_dtype)
+        if self._compiled is None:
+            if u.ndim != 1:
+                raise ValueError(f"u must have shape (nu,), got {tuple(u.shape)}")
+            self._compile(u.shape[0])
+        if y.shape != (self.model.ny,):
+            raise ValueError(f"y must have shape ({self.model.ny},), got {tuple(y.shape)}")
+        if u.shape != (self.nu,):
+            raise ValueError(f"u must have shape ({self.nu},), got {tuple(u.shape)}")
+        return y, u
+
+    def step(
+        self,
+        state: ParticleFilterState,
+        y: Float[Array, " ny"],
+        u: Float[Array, " nu"] | None = None,
+    ) -> tuple[ParticleFilterState, Float[Array, " nx"], Float[Array, "nx nx"]]:
+        """One particle-filter step, pure: ``(new_state, mean (nx,), cov (nx, nx))`` of
+        ``p(x_k | y_0..y_k)``.
+
+        Args:
+            state: :class:`ParticleFilterState` (``initial_state`` or a previous result).
+            y: measurement ``(ny,)`` (NumPy or JAX; ``NaN`` = missing component).
+            u: input ``(nu,)``, or ``None`` for a model without inputs.
+        """
+        y, u = self._args(y, u)
+        return self._compiled(state, y, u)
+
+    def update(self, y: Float[Array, " ny"], u: Float[Array, " nu"] | None = None) -> np.ndarray:
+        """Advance the internal ``state`` by one sample; return the filtered mean as NumPy."""
+        self.state, mean, _ = self.step(self.state, y, u)
+        return np.asarray(mean)
+
+    def reset(self, state: ParticleFilterState | None = None) -> None:
+        """Restart :meth:`update` from ``state`` (default: ``initial_state``)."""
+        self.state = self.initial_state if state is None else state
+
+
+def pf_online(
+    model: NonlinearGaussianSSM,
+    key: PRNGKeyArray,
+    num_particles: int,
+    *,
+    proposal: str = "ekf",
+    resampling: str = "systematic",
+    ess_threshold: float = 0.5,
+    linearise_at: str = "particles",
+    dtype=None,
+    nu: int | None = None,
+) -> OnlinePF:
+    """An :class:`OnlinePF`: the particle-filter step compiled ahead of time
+    (``jax.jit(...).lower(...).compile()``) with the model's arrays closed over.
+
+    Args:
+        model: :class:`~jaxfusion.NonlinearGaussianSSM`; its values are frozen in.
+        key: PRNG key of the filter (held in the state; same key, same result as
+            :func:`particle_filter`).
+        num_particles: ``n >= 1``.
+        proposal, resampling, ess_threshold, linearise_at: as in :func:`particle_filter`.
+        dtype: working dtype (default: the model's).
+        nu: input size; compiles now if given, else on the first call.
+
+    Returns:
+        :class:`OnlinePF` with ``step(state, y, u) -> (state, mean, cov)`` (pure) and
+        ``update(y, u) -> mean`` (state kept inside, NumPy out).
+
+    Raises:
+        ValueError: as :func:`particle_filter` for the options, key and model.
+
+    Example::
+
+        pf = pf_online(model, jax.random.key(0), 1000, linearise_at="mean", nu=2)
+        for y, u in robot_loop():
+            x_hat = pf.update(y, u)
+    """
+    return OnlinePF(
+        model,
+        key,
+        num_particles,
+        proposal=proposal,
+        resampling=resampling,
+        ess_threshold=ess_threshold,
+        linearise_at=linearise_at,
+        dtype=dtype,
+        nu=nu,
+    )

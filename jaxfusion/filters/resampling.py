@@ -29,7 +29,14 @@ import jax.numpy as jnp
 
 from .._types import Array, Float, PRNGKeyArray
 
-__all__ = ["multinomial", "normalise_log_weights", "stratified", "systematic", "SCHEMES"]
+__all__ = [
+    "SCHEMES",
+    "ancestors_normalised",
+    "multinomial",
+    "normalise_log_weights",
+    "stratified",
+    "systematic",
+]
 
 
 def normalise_log_weights(
@@ -64,11 +71,36 @@ def normalise_log_weights(
 def _inverse_cdf(log_weights: Float[Array, " N"], u: Float[Array, " n"]) -> Array:
     """Indices ``min{i : cumsum(W)_i > u_j}`` for sorted or unsorted ``u`` in ``[0, 1)``."""
     log_W, _ = normalise_log_weights(log_weights)
-    cdf = jnp.cumsum(jnp.exp(log_W))
+    return _inverse_cdf_normalised(jnp.exp(log_W), u)
+
+
+def _inverse_cdf_normalised(W: Float[Array, " N"], u: Float[Array, " n"]) -> Array:
+    """:func:`_inverse_cdf` for weights ``W`` that already sum to one."""
+    cdf = jnp.cumsum(W)
     # Guard against rounding: the last entry is exactly 1, so every u < 1 finds an index.
     cdf = cdf.at[-1].set(1.0)
     idx = jnp.searchsorted(cdf, u, side="right")
-    return jnp.minimum(idx, log_W.shape[0] - 1).astype(jnp.int32)
+    return jnp.minimum(idx, W.shape[0] - 1).astype(jnp.int32)
+
+
+def _uniforms(name: str, key: PRNGKeyArray, n: int, dtype) -> Float[Array, " n"]:
+    """The ``n`` points ``U_j`` of scheme ``name`` (module docstring)."""
+    if name == "systematic":
+        v = jax.random.uniform(key, (), dtype=dtype)
+        return (jnp.arange(n, dtype=dtype) + v) / n
+    if name == "stratified":
+        v = jax.random.uniform(key, (n,), dtype=dtype)
+        return (jnp.arange(n, dtype=dtype) + v) / n
+    return jax.random.uniform(key, (n,), dtype=dtype)
+
+
+def ancestors_normalised(name: str, key: PRNGKeyArray, W: Float[Array, " N"], n: int) -> Array:
+    """Ancestor indices of scheme ``name`` for normalised weights ``W`` (``sum W = 1``).
+
+    The same draws as ``SCHEMES[name](key, log(W), n)`` without normalising again (the particle
+    filter has ``W`` at hand); no underflow guard, ``W`` must be valid.
+    """
+    return _inverse_cdf_normalised(W, _uniforms(name, key, _check_n(n), W.dtype))
 
 
 def _check_n(n) -> int:
@@ -90,9 +122,7 @@ def systematic(key: PRNGKeyArray, log_weights: Float[Array, " N"], n: int) -> Ar
     """
     n = _check_n(n)
     dtype = jnp.result_type(log_weights, float)
-    v = jax.random.uniform(key, (), dtype=dtype)
-    u = (jnp.arange(n, dtype=dtype) + v) / n
-    return _inverse_cdf(log_weights, u)
+    return _inverse_cdf(log_weights, _uniforms("systematic", key, n, dtype))
 
 
 def stratified(key: PRNGKeyArray, log_weights: Float[Array, " N"], n: int) -> Array:
@@ -108,9 +138,7 @@ def stratified(key: PRNGKeyArray, log_weights: Float[Array, " N"], n: int) -> Ar
     """
     n = _check_n(n)
     dtype = jnp.result_type(log_weights, float)
-    v = jax.random.uniform(key, (n,), dtype=dtype)
-    u = (jnp.arange(n, dtype=dtype) + v) / n
-    return _inverse_cdf(log_weights, u)
+    return _inverse_cdf(log_weights, _uniforms("stratified", key, n, dtype))
 
 
 def multinomial(key: PRNGKeyArray, log_weights: Float[Array, " N"], n: int) -> Array:
@@ -126,8 +154,7 @@ def multinomial(key: PRNGKeyArray, log_weights: Float[Array, " N"], n: int) -> A
     """
     n = _check_n(n)
     dtype = jnp.result_type(log_weights, float)
-    u = jax.random.uniform(key, (n,), dtype=dtype)
-    return _inverse_cdf(log_weights, u)
+    return _inverse_cdf(log_weights, _uniforms("multinomial", key, n, dtype))
 
 
 SCHEMES: dict[str, Callable] = {

@@ -90,7 +90,7 @@ def run_observer(spec: ObserverSpec, robot, Ts, record, bias: bool, qa0, key=Non
 
         key = jax.random.PRNGKey(0) if key is None else key
         n = int(opts.get("num_particles", 300))
-        return particle_filter(model, ys, us, key, n, proposal="ekf").means
+        return particle_filter(model, ys, us, key, n, proposal="ekf", linearise_at="mean").means
     if spec.estimator == "linear":
         from ..filters import linear_observer, linear_observer_from_model
 
@@ -111,17 +111,18 @@ def online_timing(spec: ObserverSpec, robot, Ts, record, bias, qa0, opts=None, r
         state = None
         step = lambda s, y, u: (s, online.update(y, u))
     elif spec.estimator == "pf":
-        from ..filters import pf_init, pf_step
+        from ..filters import pf_online
 
         n = int(opts.get("num_particles", 300))
-        state = pf_init(model, jax.random.PRNGKey(0), n)
-        step = lambda s, y, u: pf_step(model, s, y, u)
+        online = pf_online(model, jax.random.PRNGKey(0), n, linearise_at="mean", nu=us.shape[1])
+        state = None
+        step = lambda s, y, u: (s, online.update(y, u))
     elif spec.estimator == "linear":
-        from ..filters import linear_observer_from_model, observer_init, observer_step
+        from ..filters import linear_observer_from_model, observer_online
 
-        obs = linear_observer_from_model(model, us.shape[1], Ts=Ts)
-        state = observer_init(obs)
-        step = lambda s, y, u: observer_step(obs, s, y, u)
+        online = observer_online(linear_observer_from_model(model, us.shape[1], Ts=Ts))
+        state = None
+        step = lambda s, y, u: (s, online.update(y, u))
     else:
         return None
     med, _ = time_online(step, state, ys, us, repeats=repeats)

@@ -1,0 +1,240 @@
+"""Online steppers (``pf_online``, ``observer_online``) and the structure-aware EKF proposal.
+
+* The ahead-of-time compiled steppers run the same step as the scans: a loop over a record
+  reproduces ``particle_filter`` / ``linear_observer`` at the same key (to rounding).
+* The EKF proposal in noise coordinates (information form for ``nw <= ny``, perturbation form
+  for ``nw > ny``, one shared Jacobian for ``linearise_at="mean"``) is exact on a linear
+  Gaussian model: every weight increment equals ``log p(y_k | x_{k-1}^i)`` whatever the
+  sample, and the samples have the Kalman posterior's moments (fixed key, stated tolerances).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_particle import KF_LL, KF_MEANS, MODEL, YS, _kalman, _run_keys, _simulate
+
+import jaxfusion as jf
+from jaxfusion.filters import (
+    OnlineObserver,
+    OnlinePF,
+    design_observer,
+    linear_observer,
+    observer_online,
+    particle_filter,
+    pf_online,
+)
+from jaxfusion.filters import particle as P
+
+# ---------------------------------------------------------------------------------------
+# The proposal, one step, on a linear Gaussian model
+# ---------------------------------------------------------------------------------------
+NX, NY = 3, 2
+A_MAT = np.array([[1.0, 0.1, 0.0], [0.0, 0.9, 0.2], [0.1, 0.0, 0.8]])
+H_MAT = np.array([[1.0, 0.5, 0.0], [0.0, 0.3, 1.0]])
+R_MAT = np.array([[0.02, 0.005], [0.005, 0.05]])
+
+
+def _one_step_case(nv: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    G = rng.normal(size=(NX, nv))
+    Qv = np.diag(rng.uniform(0.2, 1.0, size=nv))
+    Hj = jnp.asarray(H_MAT)
+    model = jf.NonlinearGaussianSSM(
+        lambda x, u: jnp.asarray(A_MAT) @ x,
+        lambda x, u: Hj @ x,
+        Qv,
+        R_MAT,
+        np.zeros(NX),
+        np.eye(NX),
+        G=lambda x: jnp.asarray(G),
+    )
+    B = jnp.asarray(G @ np.linalg.cholesky(Qv))
+    a = jnp.asarray(rng.normal(size=(5, NX)))
+    y = jnp.asarray(rng.normal(size=NY))
+    return model, B, a, y
+
+
+def _exact_log_alpha(B, a, y):
+    """``log N(y; H a^i, H B B^T H^T + R)``, the optimal proposal's weight."""
+    S = H_MAT @ np.asarray(B) @ np.asarray(B).T @ H_MAT.T + R_MAT
+    r = np.asarray(y) - np.asarray(a) @ H_MAT.T
+    quad = np.einsum("ni,ij,nj->n", r, np.linalg.inv(S), r)
+    return -0.5 * (quad + np.log(np.linalg.det(2 * np.pi * S)))
+
+
+@pytest.mark.parametrize("nv", [1, 2, 3], ids=["info nw<ny", "info nw=ny", "perturb nw>ny"])
+@pytest.mark.parametrize("linearise_at", ["particles", "mean"])
+def test_ekf_proposal_weights_are_optimal_on_linear_model(nv, linearise_at):
+    model, B, a, y = _one_step_case(nv)
+    model = model.astype(jnp.float64)
+    log_w = jnp.log(jnp.asarray([0.1, 0.3, 0.2, 0.25, 0.15]))
+    for k in range(3):  # any sample gives the same weight
+        x, log_alpha = P._propose(
+            model,
+            "ekf",
+            a,
+            B,
+            jax.random.key(k),
+            y,
+            jnp.zeros(0),
+            model.R,
+            log_w,
+            linearise_at=linearise_at,
+        )
+        np.testing.assert_allclose(log_alpha, _exact_log_alpha(B, a, y), rtol=0, atol=1e-10)
+        assert x.shape == a.shape
+
+
+@pytest.mark.parametrize("nv", [1, 3], ids=["information", "perturbation"])
+def test_ekf_proposal_samples_the_kalman_posterior(nv):
+    # Many draws for one particle: mean and covariance of x equal the Kalman update of
+    # N(a, B B^T) with y, within 5 standard errors (n = 40000 at a fixed key).
+    model, B, a, y = _one_step_case(nv, seed=1)
+    n = 40000
+    a_rep = jnp.broadcast_to(a[0], (n, NX))
+    x, _ = P._propose(model, "ekf", a_rep, B, jax.random.key(7), y, jnp.zeros(0), model.R)
+    P0 = np.asarray(B) @ np.asarray(B).T
+    S = H_MAT @ P0 @ H_MAT.T + R_MAT
+    K = P0 @ H_MAT.T @ np.linalg.inv(S)
+    m_post = np.asarray(a[0]) + K @ (np.asarray(y) - H_MAT @ np.asarray(a[0]))
+    P_post = P0 - K @ S @ K.T
+    x = np.asarray(x)
+    sd = np.sqrt(np.diag(P_post))
+    np.testing.assert_array_less(np.abs(x.mean(0) - m_post), 5 * sd / np.sqrt(n) + 1e-12)
+    np.testing.assert_allclose(np.cov(x.T), P_post, atol=5 * np.sqrt(2 / n) * sd.max() ** 2)
+
+
+def test_missing_component_is_ignored_by_the_proposal():
+    model, B, a, y = _one_step_case(3)
+    y_miss = y.at[1].set(jnp.nan)
+    _, la = P._propose(model, "ekf", a, B, jax.random.key(0), y_miss, jnp.zeros(0), model.R)
+    # exact: only the first component observed
+    S = (H_MAT @ np.asarray(B) @ np.asarray(B).T @ H_MAT.T + R_MAT)[:1, :1]
+    r = float(y[0]) - np.asarray(a) @ H_MAT[0]
+    exact = -0.5 * (r**2 / S[0, 0] + np.log(2 * np.pi * S[0, 0]))
+    np.testing.assert_allclose(la, exact, atol=1e-10)
+
+
+@pytest.mark.parametrize("proposal", ["ekf", "bootstrap"])
+def test_mean_linearisation_log_likelihood_unbiased(proposal):
+    r = _run_keys(MODEL, YS, 500, proposal, n_keys=16, linearise_at="mean")
+    ratio = np.exp(np.asarray(r.log_likelihood) - KF_LL)
+    se = ratio.std(ddof=1) / np.sqrt(len(ratio))
+    assert abs(ratio.mean() - 1.0) < 4 * se + 1e-3, (ratio.mean(), se)
+    err = np.sqrt(np.mean((np.asarray(r.means) - KF_MEANS) ** 2))
+    assert err < {"ekf": 0.05, "bootstrap": 0.15}[proposal], err
+
+
+def test_state_dependent_noise_map_with_mean_linearisation():
+    # G(x^i) per particle, one Jacobian of h at the mean: still exact on the linear model.
+    Gc = np.array([[0.0], [1.0]])
+    Qv = np.array([[0.05]])
+    model = jf.NonlinearGaussianSSM(
+        lambda x, u: jnp.asarray([[1.0, 0.1], [-0.2, 0.9]]) @ x,
+        lambda x, u: jnp.asarray([[1.0, 0.5]]) @ x,
+        Qv,
+        [[0.01]],
+        np.zeros(2),
+        np.eye(2),
+        G=lambda x: jnp.asarray(Gc) + 0.0 * x[0],
+    )
+    GQG = Gc @ Qv @ Gc.T
+    ys = _simulate(GQG, seed=3)
+    _, _, ll_kf = _kalman(ys, GQG)
+    r = _run_keys(model, ys, 400, "ekf", n_keys=16, linearise_at="mean")
+    ratio = np.exp(np.asarray(r.log_likelihood) - ll_kf)
+    se = ratio.std(ddof=1) / np.sqrt(len(ratio))
+    assert abs(ratio.mean() - 1.0) < 4 * se + 1e-3, (ratio.mean(), se)
+
+
+def test_bad_linearise_at_raises():
+    with pytest.raises(ValueError, match="linearise_at"):
+        particle_filter(MODEL, YS, None, jax.random.key(0), 10, linearise_at="middle")
+    with pytest.raises(ValueError, match="linearise_at"):
+        pf_online(MODEL, jax.random.key(0), 10, linearise_at=None)
+
+
+# ---------------------------------------------------------------------------------------
+# Online steppers reproduce the scans
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "proposal,linearise_at",
+    [("ekf", "particles"), ("ekf", "mean"), ("bootstrap", "particles")],
+)
+def test_pf_online_reproduces_particle_filter(proposal, linearise_at):
+    key = jax.random.key(11)
+    r = particle_filter(MODEL, YS, None, key, 64, proposal=proposal, linearise_at=linearise_at)
+    pf = pf_online(MODEL, key, 64, proposal=proposal, linearise_at=linearise_at)
+    assert isinstance(pf, OnlinePF)
+    means = np.array([pf.update(y) for y in YS])
+    np.testing.assert_allclose(means, r.means, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(pf.state.log_likelihood, r.log_likelihood, atol=1e-9)
+    assert int(pf.state.step) == len(YS)
+    # pure step: the same state twice gives the same result; update() did not touch it
+    st = pf.initial_state
+    a, b = pf.step(st, YS[0]), pf.step(st, YS[0])
+    for u, v in [(a[0].particles, b[0].particles), (a[1], b[1]), (a[2], b[2])]:
+        np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+    np.testing.assert_array_equal(jax.random.key_data(a[0].key), jax.random.key_data(b[0].key))
+    np.testing.assert_allclose(a[1], r.means[0], atol=1e-12)
+    pf.reset()
+    np.testing.assert_allclose(pf.update(YS[0]), r.means[0], atol=1e-12)
+
+
+def test_pf_online_with_inputs_and_shape_errors():
+    Bu = jnp.asarray([[0.0], [0.1]])
+    model = jf.NonlinearGaussianSSM(
+        lambda x, u: jnp.asarray([[1.0, 0.1], [-0.2, 0.9]]) @ x + Bu @ u,
+        lambda x, u: jnp.asarray([jnp.sin(x[0]) + 0.5 * x[1]]),
+        0.05 * np.eye(2),
+        [[0.01]],
+        np.zeros(2),
+        np.eye(2),
+    )
+    us = np.linspace(-1, 1, len(YS))[:, None]
+    key = jax.random.PRNGKey(5)  # a legacy key
+    r = particle_filter(model, YS, us, key, 50, linearise_at="mean")
+    pf = pf_online(model, key, 50, linearise_at="mean", nu=1)
+    means = np.array([pf.update(y, u) for y, u in zip(YS, us, strict=True)])
+    np.testing.assert_allclose(means, r.means, atol=1e-12)
+    with pytest.raises(ValueError, match="y must have shape"):
+        pf.update(np.zeros(2), us[0])
+    with pytest.raises(ValueError, match="u must have shape"):
+        pf.update(YS[0], np.zeros(3))
+    with pytest.raises(ValueError, match="num_particles"):
+        pf_online(model, key, 0)
+    with pytest.raises(ValueError, match="model"):
+        pf_online("model", key, 4)
+
+
+def test_pf_online_float32():
+    pf = pf_online(MODEL, jax.random.key(0), 32, dtype=jnp.float32)
+    m = pf.update(YS[0])
+    assert m.dtype == np.float32 and np.all(np.isfinite(m))
+
+
+@pytest.mark.parametrize("form", ["current", "predictor"])
+def test_observer_online_reproduces_linear_observer(form):
+    rng = np.random.default_rng(0)
+    F = np.array([[1.0, 0.1, 0.0], [0.0, 1.0, 0.1], [0.0, 0.0, 0.95]])
+    B = rng.normal(size=(3, 2))
+    C = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    obs = design_observer(F, B, C, [0.5, 0.6, 0.7], form=form, x0=rng.normal(size=3))
+    ys = rng.normal(size=(30, 2))
+    ys[4, 1] = np.nan
+    us = rng.normal(size=(30, 2))
+    ref = linear_observer(obs, ys, us)
+    online = observer_online(obs)
+    assert isinstance(online, OnlineObserver)
+    xs = np.array([online.update(y, u) for y, u in zip(ys, us, strict=True)])
+    np.testing.assert_allclose(xs, ref, rtol=0, atol=1e-12)
+    st, x0 = online.step(online.initial_state, ys[0], us[0])
+    np.testing.assert_allclose(x0, ref[0], atol=1e-12)
+    assert int(st.step) == 1 and int(online.state.step) == 30
+    online.reset()
+    np.testing.assert_allclose(online.update(ys[0], us[0]), ref[0], atol=1e-12)
+    with pytest.raises(ValueError, match="u must have shape"):
+        online.update(ys[0], np.zeros(3))
+    with pytest.raises(ValueError, match="obs"):
+        observer_online("obs")
