@@ -34,6 +34,7 @@ from .._checks import as_array, check_finite, check_positive, is_concrete
 from .._types import Array, Float
 from ..ssm import FilterResult, NonlinearGaussianSSM
 from ._core import measurement_update, predict, process_cov
+from ._online import OnlineArgs, aot_compile
 
 __all__ = ["EKFState", "OnlineEKF", "ekf", "ekf_init", "ekf_online", "ekf_step"]
 
@@ -351,7 +352,7 @@ def ekf_step(
 # ---------------------------------------------------------------------------------------
 # Ahead-of-time compiled online stepper
 # ---------------------------------------------------------------------------------------
-class OnlineEKF:
+class OnlineEKF(OnlineArgs):
     """An EKF for a real-time loop: the step compiled ahead of time with the model frozen in.
 
     Build it with :func:`ekf_online`.  :meth:`step` is pure; :meth:`update` keeps the state in
@@ -399,26 +400,8 @@ class OnlineEKF:
         def step(state, y, u):
             return _ekf_online_step(model, state, y, u)
 
-        spec = lambda *shape: jax.ShapeDtypeStruct(shape, dtype)
-        state_spec = jax.tree_util.tree_map(
-            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), self.initial_state
-        )
-        self._compiled = jax.jit(step).lower(state_spec, spec(ny), spec(nu)).compile()
+        self._compiled = aot_compile(step, self.initial_state, ny, nu, dtype)
         self.nu = nu
-
-    def _args(self, y, u):
-        # The executable takes exactly (ny,) and (nu,) arrays of the working dtype.
-        y = np.asarray(y, self._np_dtype)
-        u = self._zero_u if u is None and self.nu in (None, 0) else np.asarray(u, self._np_dtype)
-        if self._compiled is None:
-            if u.ndim != 1:
-                raise ValueError(f"u must have shape (nu,), got {tuple(u.shape)}")
-            self._compile(u.shape[0])
-        if y.shape != (self.model.ny,):
-            raise ValueError(f"y must have shape ({self.model.ny},), got {tuple(y.shape)}")
-        if u.shape != (self.nu,):
-            raise ValueError(f"u must have shape ({self.nu},), got {tuple(u.shape)}")
-        return y, u
 
     def step(
         self, state: EKFState, y: Float[Array, " ny"], u: Float[Array, " nu"] | None = None

@@ -690,9 +690,8 @@ def linear_observer_from_model(
     C, D = jac(model.h, x0, u0)
     x1 = x0 + 0.37 * (1.0 + jnp.abs(x0))
     u1 = u0 + 0.59
-    lin = (
-        np.allclose(model.f(x1, u1), F @ x1 + B @ u1, rtol=1e-9, atol=1e-9)
-        and np.allclose(model.h(x1, u1), C @ x1 + D @ u1, rtol=1e-9, atol=1e-9)
+    lin = np.allclose(model.f(x1, u1), F @ x1 + B @ u1, rtol=1e-9, atol=1e-9) and np.allclose(
+        model.h(x1, u1), C @ x1 + D @ u1, rtol=1e-9, atol=1e-9
     )
     if not lin:
         raise ValueError("model must be linear in (x, u) for a linear observer (as model 4 is)")

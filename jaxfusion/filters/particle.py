@@ -117,6 +117,7 @@ import numpy as np
 from .._types import Array, Float, PRNGKeyArray
 from ..ssm import NonlinearGaussianSSM
 from ._core import measurement_update, value_and_jacobian
+from ._online import OnlineArgs, aot_compile
 from .ekf import _check_output_shapes, _dtype, _prepare
 from .resampling import SCHEMES, ancestors_normalised, normalise_log_weights
 
@@ -842,7 +843,7 @@ def _pf_step_jit(model, state, y, u, proposal, resampling, ess_threshold, linear
 # ---------------------------------------------------------------------------------------
 # Ahead-of-time compiled online stepper
 # ---------------------------------------------------------------------------------------
-class OnlinePF:
+class OnlinePF(OnlineArgs):
     """A particle filter for a real-time loop: :func:`_step` compiled ahead of time with the
     model frozen in.  Build it with :func:`pf_online`.
 
@@ -914,25 +915,8 @@ class OnlinePF:
             )
             return new, mean, cov
 
-        spec = lambda *shape: jax.ShapeDtypeStruct(shape, dtype)  # noqa: E731
-        state_spec = jax.tree_util.tree_map(
-            lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), self.initial_state
-        )
-        self._compiled = jax.jit(step).lower(state_spec, spec(ny), spec(nu)).compile()
+        self._compiled = aot_compile(step, self.initial_state, ny, nu, dtype)
         self.nu = nu
-
-    def _args(self, y, u):
-        y = np.asarray(y, self._np_dtype)
-        u = self._zero_u if u is None and self.nu in (None, 0) else np.asarray(u, self._np_dtype)
-        if self._compiled is None:
-            if u.ndim != 1:
-                raise ValueError(f"u must have shape (nu,), got {tuple(u.shape)}")
-            self._compile(u.shape[0])
-        if y.shape != (self.model.ny,):
-            raise ValueError(f"y must have shape ({self.model.ny},), got {tuple(y.shape)}")
-        if u.shape != (self.nu,):
-            raise ValueError(f"u must have shape ({self.nu},), got {tuple(u.shape)}")
-        return y, u
 
     def step(
         self,

@@ -1,0 +1,35 @@
+"""The ahead-of-time compilation and argument handling shared by the online steppers
+(:class:`~jaxfusion.filters.OnlineEKF`, :class:`~jaxfusion.filters.OnlinePF`)."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+
+def aot_compile(step, initial_state, ny: int, nu: int, dtype):
+    """``jax.jit(step)`` lowered and compiled for ``(state, y (ny,), u (nu,))`` of ``dtype``."""
+    spec = lambda *shape: jax.ShapeDtypeStruct(shape, dtype)
+    state_spec = jax.tree_util.tree_map(
+        lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), initial_state
+    )
+    return jax.jit(step).lower(state_spec, spec(ny), spec(nu)).compile()
+
+
+class OnlineArgs:
+    """Mixin: converts ``(y, u)`` to the exact NumPy arrays the executable takes, compiling on
+    the first call when ``nu`` was not given.  Needs ``model``, ``nu``, ``_np_dtype``,
+    ``_zero_u``, ``_compiled`` and ``_compile(nu)`` on the subclass."""
+
+    def _args(self, y, u):
+        y = np.asarray(y, self._np_dtype)
+        u = self._zero_u if u is None and self.nu in (None, 0) else np.asarray(u, self._np_dtype)
+        if self._compiled is None:
+            if u.ndim != 1:
+                raise ValueError(f"u must have shape (nu,), got {tuple(u.shape)}")
+            self._compile(u.shape[0])
+        if y.shape != (self.model.ny,):
+            raise ValueError(f"y must have shape ({self.model.ny},), got {tuple(y.shape)}")
+        if u.shape != (self.nu,):
+            raise ValueError(f"u must have shape ({self.nu},), got {tuple(u.shape)}")
+        return y, u
