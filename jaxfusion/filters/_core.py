@@ -129,16 +129,17 @@ def _mm(A: Float[Array, "m k"], B: Float[Array, "k ..."]) -> Array:
 _UNROLL_MAX = 4
 
 
-def _cholesky_entries(S: Float[Array, "n n"]):
-    """Unrolled Cholesky ``S = L L^T`` of a small ``S``: ``(L, inv_d, log_d)`` with ``L`` a
-    nested list of scalars (``L[i][j]``, ``j <= i``), ``inv_d[j] = 1 / L[j][j]`` (from one
-    ``rsqrt`` per pivot, so the solves multiply instead of divide) and ``log_d[j] = log L_jj^2``.
+def _cholesky_entries(S):
+    """Unrolled Cholesky ``S = L L^T`` of a small ``S`` (an ``(n, n)`` array or a nested list of
+    entries ``S[i][j]``): ``(L, inv_d, log_d)`` with ``L`` a nested list of scalars
+    (``L[i][j]``, ``j <= i``), ``inv_d[j] = 1 / L[j][j]`` (from one ``rsqrt`` per pivot, so the
+    solves multiply instead of divide) and ``log_d[j] = log L_jj^2`` (``sum = log det S``).
     """
-    n = S.shape[0]
+    n = len(S)
     L = [[None] * n for _ in range(n)]
     inv_d, log_d = [], []
     for j in range(n):
-        d = S[j, j]
+        d = S[j][j]
         for k in range(j):
             d = d - L[j][k] * L[j][k]
         rs = jax.lax.rsqrt(d)
@@ -146,7 +147,7 @@ def _cholesky_entries(S: Float[Array, "n n"]):
         inv_d.append(rs)
         log_d.append(jnp.log(d))
         for i in range(j + 1, n):
-            t = S[i, j]
+            t = S[i][j]
             for k in range(j):
                 t = t - L[i][k] * L[j][k]
             L[i][j] = t * rs

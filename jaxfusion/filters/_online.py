@@ -17,9 +17,20 @@ def aot_compile(step, initial_state, ny: int, nu: int, dtype):
 
 
 class OnlineArgs:
-    """Mixin: converts ``(y, u)`` to the exact NumPy arrays the executable takes, compiling on
-    the first call when ``nu`` was not given.  Needs ``model``, ``nu``, ``_np_dtype``,
-    ``_zero_u``, ``_compiled`` and ``_compile(nu)`` on the subclass."""
+    """Mixin of the online steppers: converts ``(y, u)`` to the exact NumPy arrays the
+    executable takes (compiling on the first call when ``nu`` was not given), and the stateful
+    :meth:`update` / :meth:`reset` on top of the subclass's pure ``step``.  Needs ``model``,
+    ``nu``, ``state``, ``initial_state``, ``_np_dtype``, ``_zero_u``, ``_compiled``,
+    ``_compile(nu)`` and ``step(state, y, u) -> (state, mean, cov)`` on the subclass."""
+
+    def update(self, y, u=None) -> np.ndarray:
+        """Advance the internal ``state`` by one sample; return the filtered mean as NumPy."""
+        self.state, mean, _ = self.step(self.state, y, u)
+        return np.asarray(mean)
+
+    def reset(self, state=None) -> None:
+        """Restart :meth:`update` from ``state`` (default: ``initial_state``)."""
+        self.state = self.initial_state if state is None else state
 
     def _args(self, y, u):
         y = np.asarray(y, self._np_dtype)

@@ -416,15 +416,6 @@ class OnlineEKF(OnlineArgs):
         y, u = self._args(y, u)
         return self._compiled(state, y, u)
 
-    def update(self, y: Float[Array, " ny"], u: Float[Array, " nu"] | None = None) -> np.ndarray:
-        """Advance the internal ``state`` by one sample; return the filtered mean as NumPy."""
-        self.state, m_f, _ = self.step(self.state, y, u)
-        return np.asarray(m_f)
-
-    def reset(self, state: EKFState | None = None) -> None:
-        """Restart :meth:`update` from ``state`` (default: ``initial_state``)."""
-        self.state = self.initial_state if state is None else state
-
 
 def _ekf_online_step(model, state, y, u):
     new, (m_f, P_f, _, _) = _step(model, state, (y, u, None, None))

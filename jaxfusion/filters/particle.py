@@ -116,7 +116,13 @@ import numpy as np
 
 from .._types import Array, Float, PRNGKeyArray
 from ..ssm import NonlinearGaussianSSM
-from ._core import measurement_update, value_and_jacobian
+from ._core import (
+    _backward_rows,
+    _cholesky_entries,
+    _forward_rows,
+    measurement_update,
+    value_and_jacobian,
+)
 from ._online import OnlineArgs, aot_compile
 from .ekf import _check_output_shapes, _dtype, _prepare
 from .resampling import SCHEMES, ancestors_normalised, normalise_log_weights
@@ -357,51 +363,10 @@ _UNROLL_MAX = 8  # per-particle algebra written out up to min(ny, nw) = 8
 # (ny, nw are small), every product, factorisation and solve of the n per-particle updates is
 # elementwise: XLA fuses them into a few loops over the particles instead of n tiny matrix
 # kernels each.
-def _chol_entries(S: list) -> tuple[list, list, list]:
-    """Cholesky ``S = L L^T`` of a small SPD matrix given as entries ``S[i][j]``.
-
-    Returns ``(L, inv_d, log_d)``: ``L[i][j]`` for ``j <= i``, ``inv_d[j] = 1 / L_jj`` (one
-    ``rsqrt`` per pivot) and ``log_d[j] = log L_jj^2`` (so ``sum(log_d) = log det S``).
-    """
-    n = len(S)
-    L = [[None] * n for _ in range(n)]
-    inv_d, log_d = [], []
-    for j in range(n):
-        d = S[j][j]
-        for k in range(j):
-            d = d - L[j][k] * L[j][k]
-        rs = jax.lax.rsqrt(d)
-        L[j][j] = d * rs
-        inv_d.append(rs)
-        log_d.append(jnp.log(d))
-        for i in range(j + 1, n):
-            t = S[i][j]
-            for k in range(j):
-                t = t - L[i][k] * L[j][k]
-            L[i][j] = t * rs
-    return L, inv_d, log_d
-
-
-def _forward(L: list, inv_d: list, b: list) -> list:
-    """``L^{-1} b`` (forward substitution) on entry lists."""
-    out = []
-    for i, bi in enumerate(b):
-        for k in range(i):
-            bi = bi - L[i][k] * out[k]
-        out.append(bi * inv_d[i])
-    return out
-
-
-def _backward(L: list, inv_d: list, b: list) -> list:
-    """``L^{-T} b`` (back substitution) on entry lists."""
-    n = len(b)
-    out = [None] * n
-    for i in reversed(range(n)):
-        bi = b[i]
-        for k in range(i + 1, n):
-            bi = bi - L[k][i] * out[k]
-        out[i] = bi * inv_d[i]
-    return out
+# Unrolled small Cholesky and substitutions on entry lists, shared with the EKF.
+_chol_entries = _cholesky_entries
+_forward = _forward_rows
+_backward = _backward_rows
 
 
 def _batched_gaussian(Hw: list, r: list, z: list, e: list | None):
@@ -934,15 +899,6 @@ class OnlinePF(OnlineArgs):
         """
         y, u = self._args(y, u)
         return self._compiled(state, y, u)
-
-    def update(self, y: Float[Array, " ny"], u: Float[Array, " nu"] | None = None) -> np.ndarray:
-        """Advance the internal ``state`` by one sample; return the filtered mean as NumPy."""
-        self.state, mean, _ = self.step(self.state, y, u)
-        return np.asarray(mean)
-
-    def reset(self, state: ParticleFilterState | None = None) -> None:
-        """Restart :meth:`update` from ``state`` (default: ``initial_state``)."""
-        self.state = self.initial_state if state is None else state
 
 
 def pf_online(
