@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -22,6 +23,22 @@ class OnlineArgs:
     :meth:`update` / :meth:`reset` on top of the subclass's pure ``step``.  Needs ``model``,
     ``nu``, ``state``, ``initial_state``, ``_np_dtype``, ``_zero_u``, ``_compiled``,
     ``_compile(nu)`` and ``step(state, y, u) -> (state, mean, cov)`` on the subclass."""
+
+    def _setup(self, model, dtype, make_state, nu) -> None:
+        """Fix the working ``dtype``, cast the model, build the initial state with
+        ``make_state(model)`` and compile now when ``nu`` is given."""
+        self.dtype = jnp.dtype(dtype)
+        if not jnp.issubdtype(self.dtype, jnp.floating):
+            raise ValueError(f"dtype must be a floating dtype, got {self.dtype}")
+        self.model = model.astype(self.dtype)
+        self.initial_state = make_state(self.model)
+        self.state = self.initial_state
+        self.nu = None
+        self._np_dtype = np.dtype(self.dtype)
+        self._zero_u = np.zeros((0,), self._np_dtype)
+        self._compiled = None
+        if nu is not None:
+            self._compile(int(nu))
 
     def update(self, y, u=None) -> np.ndarray:
         """Advance the internal ``state`` by one sample; return the filtered mean as NumPy."""

@@ -378,18 +378,7 @@ class OnlineEKF(OnlineArgs):
         if not isinstance(model, NonlinearGaussianSSM):
             raise ValueError(f"model must be a NonlinearGaussianSSM, got {type(model).__name__}")
         model.check()
-        self.dtype = jnp.dtype(_dtype(model) if dtype is None else dtype)
-        if not jnp.issubdtype(self.dtype, jnp.floating):
-            raise ValueError(f"dtype must be a floating dtype, got {self.dtype}")
-        self.model = model.astype(self.dtype)
-        self.initial_state = _init(self.model)
-        self.state = self.initial_state
-        self.nu = None
-        self._np_dtype = np.dtype(self.dtype)
-        self._zero_u = np.zeros((0,), self._np_dtype)
-        self._compiled = None
-        if nu is not None:
-            self._compile(int(nu))
+        self._setup(model, _dtype(model) if dtype is None else dtype, _init, nu)
 
     def _compile(self, nu: int) -> None:
         if nu < 0:

@@ -852,19 +852,9 @@ class OnlinePF(OnlineArgs):
         )
         key = _check_key(key)
         model = _check_model(model)
-        self.dtype = jnp.dtype(_dtype(model) if dtype is None else dtype)
-        if not jnp.issubdtype(self.dtype, jnp.floating):
-            raise ValueError(f"dtype must be a floating dtype, got {self.dtype}")
-        self.model = model.astype(self.dtype)
         self.num_particles = n
-        self.initial_state = _init(self.model, key, n)
-        self.state = self.initial_state
-        self.nu = None
-        self._np_dtype = np.dtype(self.dtype)
-        self._zero_u = np.zeros((0,), self._np_dtype)
-        self._compiled = None
-        if nu is not None:
-            self._compile(int(nu))
+        dt = _dtype(model) if dtype is None else dtype
+        self._setup(model, dt, lambda m: _init(m, key, n), nu)
 
     def _compile(self, nu: int) -> None:
         if nu < 0:
