@@ -34,8 +34,9 @@ import jax.numpy as jnp
 
 from .._checks import check_positive, check_spd
 from .._types import Array, Float
-from ..filters import eks
-from ..filters._core import _cholesky, cho_solve
+from ..filters import _batched as bl
+from ..filters import ekf, eks
+from ..filters._core import value_and_jacobian
 from ..ssm import NonlinearGaussianSSM
 from .likelihood import with_Q
 
@@ -56,33 +57,29 @@ class EMResult(NamedTuple):
     converged: Array
 
 
-def _pinv_map(G: Float[Array, "nx nv"]) -> Float[Array, "nv nx"]:
-    """``G^+ = (G^T G)^{-1} G^T`` for full column rank ``G`` (Cholesky solve, no inverse)."""
-    return cho_solve(_cholesky(G.T @ G), G.T)
-
-
 def q_update(model: NonlinearGaussianSSM, sr, us, covariance_term: bool = True):
     """One M-step: ``Q_{l+1}`` from a smoother result ``sr`` (EM, or Alt. 2 without the
-    covariance term).  ``(nv, nv)``, symmetric."""
+    covariance term).  ``(nv, nv)``, symmetric.
+
+    All ``N - 1`` terms are formed at once with the batched products of
+    :mod:`jaxfusion.filters._batched`; ``F_2^+ = (F_2^T F_2)^{-1} F_2^T`` by a Cholesky solve
+    (``F_2`` of full column rank).
+    """
     xs, Ps, Cs = sr.smoothed_means, sr.smoothed_covs, sr.smoothed_cross_covs
     N = xs.shape[0]
     u_prev = us[:-1] if us is not None else jnp.zeros((N - 1, 0), xs.dtype)
-
-    def term(x_prev, x, P_prev, P, C, u):
-        fx = model.f(x_prev, u)
-        J = jax.jacfwd(lambda z: model.f(z, u))(x_prev)
-        r = x - fx
-        M = jnp.outer(r, r)
-        if covariance_term:
-            JC = J @ C.T
-            M = M + J @ P_prev @ J.T - JC - JC.T + P
-        if model.G is None:
-            return M
-        Gp = _pinv_map(model.noise_map(x_prev))
-        return Gp @ M @ Gp.T
-
-    terms = jax.vmap(term)(xs[:-1], xs[1:], Ps[:-1], Ps[1:], Cs, u_prev)
-    Q = jnp.sum(terms, axis=0) / (N - 1)
+    fx, J = jax.vmap(lambda x, u: value_and_jacobian(model.f, x, u))(xs[:-1], u_prev)
+    r = xs[1:] - fx
+    M = r[:, :, None] * r[:, None, :]
+    if covariance_term:
+        J = J.astype(xs.dtype)
+        JCt = bl.mm(J, bl.mT(Cs))
+        M = M + bl.mm(bl.mm(J, Ps[:-1]), bl.mT(J)) - JCt - bl.mT(JCt) + Ps[1:]
+    if model.G is not None:
+        G = jax.vmap(model.noise_map)(xs[:-1])  # (N-1, nx, nv)
+        Gp = bl.cho_solve(bl.mm(bl.mT(G), G), bl.mT(G))  # F_2^+, (N-1, nv, nx)
+        M = bl.mm(bl.mm(Gp, M), bl.mT(Gp))
+    Q = jnp.sum(M, axis=0) / (N - 1)
     return 0.5 * (Q + Q.T)
 
 
@@ -121,8 +118,11 @@ def _run(model, ys, us, max_iter, m, gamma, covariance_term, diagonal):
         return (~done) & (l < max_iter)
 
     Q, l, lls, done = jax.lax.while_loop(cond, body, (model.Q, jnp.asarray(0), lls0, False))
-    # Likelihood of the final Q when the loop ran out of iterations.
-    final_ll = jnp.where(done, lls[l], eks(with_Q(model, Q), ys, us).log_likelihood)
+    # Likelihood of the final Q when the loop ran out of iterations: one forward filter (the
+    # smoother's likelihood is its forward pass's), skipped when the rule fired.
+    final_ll = jax.lax.cond(
+        done, lambda: lls[l], lambda: ekf(with_Q(model, Q), ys, us).log_likelihood
+    )
     lls = lls.at[l].set(final_ll)
     return EMResult(Q=Q, log_likelihoods=lls, num_iters=l, converged=done)
 
