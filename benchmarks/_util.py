@@ -26,6 +26,25 @@ from pathlib import Path
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
+def one_core(core: int = 0) -> None:
+    """Run this process on one core, with single-threaded XLA, NumPy and BLAS.
+
+    Call before JAX (and NumPy) start: the threads they create later inherit the affinity,
+    and XLA:CPU sizes its thread pool from the cores it may use.  Why the benchmarks do this:
+    XLA:CPU's runtime executes independent kernels of a loop body concurrently on that pool;
+    for the microsecond kernels of a filter step the hand-off costs more than it gains
+    (measured on 2 cores: model 1's EKF scan 2-3x the CPU time, 1.5x the wall time, of the
+    same scan on one core).  Pinning both peers to one core compares the work each does.
+    """
+    os.sched_setaffinity(0, {core})
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "")
+        + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    )
+    for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[v] = "1"
+
+
 def _cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

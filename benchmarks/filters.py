@@ -266,8 +266,11 @@ def worker_online(data: str, sync: bool) -> dict:
 # ---------------------------------------------------------------------------------------
 # Driver
 # ---------------------------------------------------------------------------------------
+ALL_CORES = "--all-cores" in sys.argv
+
+
 def _run(python: str, *args: str) -> dict:
-    cmd = [python, os.path.abspath(__file__), *args]
+    cmd = [python, os.path.abspath(__file__), *args] + (["--all-cores"] if ALL_CORES else [])
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=ROOT).stdout
     return json.loads(out.strip().splitlines()[-1])
 
@@ -346,6 +349,7 @@ def main() -> None:
               "online_max_abs_diff_vs_ekf": on_sync["max_abs_diff_vs_ekf"]}  # fmt: skip
     print(json.dumps(checks, indent=1))
     notes = f"""
+Workers: {"all cores (unpinned)" if ALL_CORES else "each pinned to one core, single-threaded XLA and BLAS (`_util.one_core`; `--all-cores` to unpin)"}.
 SIM1 record, N = {N} samples at Ts = {TS * 1e3:g} ms, float64, one CPU device.  *wall*:
 median of {REPEATS} runs after compilation (*best*: the fastest); *CPU*: CPU time of the
 process (all threads) per run, median and minimum of {REPEATS} runs.  The machine is shared
@@ -379,7 +383,7 @@ Targets (issue 3): EKF and EKS >= {sp:g}x dynamax per step; online step
 <= {TARGETS["online_us"]:g} µs; vmap <= {vt:g} µs per run-step.
 """
     js, md = write_results(
-        "filters",
+        "filters_all_cores" if ALL_CORES else "filters",
         rows,
         title="EKF / EKS on model 1 vs dynamax; online latency; vmap throughput",
         columns=[
@@ -409,7 +413,13 @@ if __name__ == "__main__":
     ap.add_argument("--worker", choices=["jaxfusion", "dynamax", "online"], help=argparse.SUPPRESS)
     ap.add_argument("--data", help=argparse.SUPPRESS)
     ap.add_argument("--sync", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--all-cores", action="store_true", help="do not pin the workers to one core")
     a = ap.parse_args()
+    if a.worker and not a.all_cores:
+        sys.path.insert(0, HERE)
+        from _util import one_core
+
+        one_core()  # before JAX starts: every worker (both peers) on one core, see _util
     if a.worker == "jaxfusion":
         print(json.dumps(worker_jaxfusion(a.data)))
     elif a.worker == "dynamax":

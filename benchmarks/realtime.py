@@ -28,19 +28,15 @@ our bootstrap PF >= 30x faster than ``particles`` at the same size.
 from __future__ import annotations
 
 import os
+import sys
 
-# One core, single-threaded XLA and BLAS: set before NumPy and JAX start their thread pools.
-os.sched_setaffinity(0, {0})
-os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "")
-    + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-)
-for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_v] = "1"
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _util import machine_info, one_core, write_results  # noqa: E402
+
+one_core()  # before NumPy and JAX start their thread pools
 
 import argparse  # noqa: E402
 import statistics  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 
 import jax  # noqa: E402
@@ -48,9 +44,6 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _util import machine_info, write_results  # noqa: E402
 
 from jaxfusion import filters, models, sim  # noqa: E402
 

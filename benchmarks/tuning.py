@@ -17,6 +17,10 @@
 Every jitted function is compiled (and run once) before timing; every timed call ends with
 ``block_until_ready``; reported are medians.
 
+Both jaxfusion and pykalman run in this one process, pinned to one core with single-threaded
+XLA and BLAS (``_util.one_core``); ``--all-cores`` leaves the process unpinned and writes
+``tuning_all_cores.{json,md}`` instead.
+
     python benchmarks/tuning.py          # writes benchmarks/results/tuning.{json,md}
 """
 
@@ -26,7 +30,14 @@ import os
 import sys
 import time
 
-import jax
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _util import compile_timed, machine_info, one_core, time_runs, write_results  # noqa: E402
+
+ALL_CORES = "--all-cores" in sys.argv
+if not ALL_CORES:
+    one_core()  # both peers on one core (see _util.one_core); before JAX and NumPy start
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
@@ -34,9 +45,6 @@ import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import scipy.linalg  # noqa: E402
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _util import compile_timed, machine_info, time_runs, write_results  # noqa: E402
 
 import jaxfusion as jf  # noqa: E402
 from jaxfusion import sim  # noqa: E402
@@ -277,8 +285,10 @@ def main() -> None:
         f"{total:.0f} s; 1-minute load average {os.getloadavg()[0]:.1f} at the end (other work "
         f"on the machine inflates absolute times; ratios compare runs made minutes apart)."
     )
+    cores = "all cores (unpinned)" if ALL_CORES else "one core (pinned, single-threaded XLA/BLAS)"
+    notes = f"Process: {cores}.  " + notes
     js, md = write_results(
-        "tuning",
+        "tuning_all_cores" if ALL_CORES else "tuning",
         rows,
         title="EM for Q: time per iteration, N = 20 000 (float64)",
         columns=[
