@@ -756,13 +756,15 @@ def test_no_recompilation_for_new_values(short_lin):
                                 min_delta=g),
         lambda q, g: em_batch(m, q * np.stack([np.eye(2)] * 2), ys, max_iter=4, gamma=g),
     ]  # fmt: skip
-    for run in runs:
+    TRACES[0] = 0
+    for i, run in enumerate(runs):
         jax.block_until_ready(run(1.0, 0.0))
         before = TRACES[0]
-        assert before > 0
+        # The first run traces f; later ones may reuse inner jitted pieces it traced (em's final
+        # likelihood is the same jitted EKF the optimiser uses), so only the first must count.
+        assert before > 0 or i > 0
         jax.block_until_ready(run(2.0, 0.5))
         assert TRACES[0] == before
-        TRACES[0] = 0
 
 
 # ---------------------------------------------------------------------------------------
