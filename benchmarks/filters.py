@@ -19,6 +19,9 @@ Rows, each timed after compilation (``block_until_ready``, median of ``REPEATS``
 - *vmap*: ``jax.vmap`` of ``ekf`` over 1000 Monte Carlo noise realisations of a 200-sample
   stretch, per run-step.
 
+Every worker process (both peers) is pinned to one core with single-threaded XLA and BLAS
+(``_util.one_core``: XLA:CPU's concurrent execution of a loop body's tiny kernels costs more
+than it gains); ``--all-cores`` leaves them unpinned and writes ``filters_all_cores.*``.
 The machine is shared (see the load average): the CPU-time medians are the better figures,
 and the ratios are of CPU times measured in the same run.
 
