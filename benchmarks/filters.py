@@ -351,8 +351,14 @@ def main() -> None:
               "rms_velocity_error_vs_truth_dynamax": rms(b),
               "online_max_abs_diff_vs_ekf": on_sync["max_abs_diff_vs_ekf"]}  # fmt: skip
     print(json.dumps(checks, indent=1))
+    cores_txt = (
+        "all cores (unpinned)"
+        if ALL_CORES
+        else "each pinned to one core, single-threaded XLA and BLAS (`_util.one_core`; "
+        "`--all-cores` to unpin)"
+    )
     notes = f"""
-Workers: {"all cores (unpinned)" if ALL_CORES else "each pinned to one core, single-threaded XLA and BLAS (`_util.one_core`; `--all-cores` to unpin)"}.
+Workers: {cores_txt}.
 SIM1 record, N = {N} samples at Ts = {TS * 1e3:g} ms, float64, one CPU device.  *wall*:
 median of {REPEATS} runs after compilation (*best*: the fastest); *CPU*: CPU time of the
 process (all threads) per run, median and minimum of {REPEATS} runs.  The machine is shared
