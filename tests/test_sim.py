@@ -304,6 +304,22 @@ def test_jit_does_not_retrace(short_traj):
     np.testing.assert_array_equal(a.x, counted_simulate(s, short_traj, jax.random.PRNGKey(0)).x)
 
 
+def test_scenarios_share_one_compilation():
+    """SIM1, SIM2 and SIM3 differ in values only (their names are static but unused), so
+    ``simulate_jit`` compiles once for all three."""
+    from jaxfusion.sim.simulator import _simulate_jit
+    from jaxfusion.sim.trajectory import hold_trajectory
+
+    s1 = sim.sim1()
+    traj = hold_trajectory(s1.nominal, s1.Ts, jnp.array([1.2, -1.5]), 0.0123)  # a new length
+    first = sim.simulate_jit(s1, traj, jax.random.PRNGKey(0))
+    size = _simulate_jit._cache_size()
+    others = [sim.simulate_jit(sc, traj, jax.random.PRNGKey(0)) for sc in (sim.sim2(), sim.sim3())]
+    assert _simulate_jit._cache_size() == size
+    assert not np.allclose(first.y, others[0].y)  # the scenarios still differ
+    assert [sc.name for sc in (s1, sim.sim2(), sim.sim3())] == ["SIM1", "SIM2", "SIM3"]
+
+
 def test_vmap_over_keys(short_traj):
     s = fast(sim.sim1())
     keys = jax.random.split(jax.random.PRNGKey(2), 4)

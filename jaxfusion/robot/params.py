@@ -68,10 +68,10 @@ class TwoLinkFlexible(eqx.Module):
     fv: Float[Array, "2"] = eqx.field(default_factory=lambda: _f(250.0, 150.0))
     fc: Float[Array, "2"] = eqx.field(default_factory=lambda: _f(300.0, 200.0))
     fc_eps: Float[Array, "2"] = eqx.field(default_factory=lambda: _f(0.01, 0.01))
-    g: Float[Array, ""] = eqx.field(default_factory=lambda: jnp.asarray(9.81))
+    g: Float[Array, ""] = eqx.field(default_factory=lambda: jnp.asarray(9.81, dtype=float))
     # Sensor close to the tool: 1.20 m along link 2, 5 cm off the link axis.
     acc_pos: Float[Array, "2"] = eqx.field(default_factory=lambda: _f(1.20, 0.05))
-    acc_angle: Float[Array, ""] = eqx.field(default_factory=lambda: jnp.asarray(0.0))
+    acc_angle: Float[Array, ""] = eqx.field(default_factory=lambda: jnp.asarray(0.0, dtype=float))
     acc_bias: Float[Array, "2"] = eqx.field(default_factory=lambda: _f(0.0, 0.0))
 
     @property

@@ -14,6 +14,8 @@ and ``grad`` with respect to robot parameters all work.
 
 from __future__ import annotations
 
+import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -129,8 +131,17 @@ def simulate(
     )
 
 
-simulate_jit = jax.jit(simulate)
-"""``jax.jit(simulate)``, compiled once per (scenario structure, trajectory length)."""
+_simulate_jit = jax.jit(simulate)
+
+
+def simulate_jit(scenario: Scenario, traj, key: PRNGKeyArray) -> SimLog:
+    """``jax.jit(simulate)``, compiled once per scenario structure and trajectory length.
+
+    The scenario's ``name`` (a static field, unused by the simulation) is blanked before the
+    call, so scenarios that differ only in their values (SIM1, SIM2, SIM3) share one
+    compilation instead of one each.
+    """
+    return _simulate_jit(dataclasses.replace(scenario, name=""), traj, key)
 
 
 def still_record(
