@@ -140,17 +140,16 @@ def _prepare(model, ys, us, q_scale, Rs, *, min_len: int = 1):
 # ---------------------------------------------------------------------------------------
 # The step
 # ---------------------------------------------------------------------------------------
-def _step(model: NonlinearGaussianSSM, state: EKFState, inputs, return_jacobian: bool = False):
+def _step(model: NonlinearGaussianSSM, state: EKFState, inputs):
     """One EKF step: update the prior of ``x_k`` with ``y_k``, then predict ``x_{k+1}``.
 
     Args:
         model: the model, its arrays already in the working dtype.
         state: :class:`EKFState` holding the prior of ``x_k``.
         inputs: ``(y_k (ny,), u_k (nu,) | None, q_scale_k () | None, R_k (ny, ny) | None)``.
-        return_jacobian: also output ``F_k`` (for the smoother).
 
     Returns:
-        ``(new_state, (m_{k|k}, P_{k|k}, m_{k|k-1}, P_{k|k-1}[, F_k]))``.
+        ``(new_state, (m_{k|k}, P_{k|k}, m_{k|k-1}, P_{k|k-1}))``.
     """
     y, u, q_scale, R = inputs
     dtype = state.mean.dtype
@@ -160,17 +159,14 @@ def _step(model: NonlinearGaussianSSM, state: EKFState, inputs, return_jacobian:
     m_f, P_f, ll = measurement_update(state.mean, state.cov, y, model.h, u, R)
     Gx = None if model.G is None else model.noise_map(m_f)
     Qx = process_cov(Gx, model.Q, 1.0 if q_scale is None else q_scale)  # transition_cov(m_f)
-    m_p, P_p, F = predict(m_f, P_f, model.f, u, Qx)
+    m_p, P_p, _ = predict(m_f, P_f, model.f, u, Qx)
     new = EKFState(
         m_p.astype(dtype),
         P_p.astype(dtype),
         state.log_likelihood + ll.astype(dtype),
         state.step + 1,
     )
-    out = (m_f.astype(dtype), P_f.astype(dtype), state.mean, state.cov)
-    if return_jacobian:
-        out = out + (F.astype(dtype),)
-    return new, out
+    return new, (m_f.astype(dtype), P_f.astype(dtype), state.mean, state.cov)
 
 
 def _init(model: NonlinearGaussianSSM) -> EKFState:
@@ -178,24 +174,23 @@ def _init(model: NonlinearGaussianSSM) -> EKFState:
     return EKFState(model.m0, model.P0, jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
 
 
-def _forward(model, ys, us, q_scale, Rs, return_jacobian: bool = False):
-    """Run the EKF scan (traced). Returns ``(FilterResult, Fs or None)``."""
+def _forward(model, ys, us, q_scale, Rs) -> FilterResult:
+    """Run the EKF scan (traced)."""
     model = model.astype(_dtype(model))
     N = ys.shape[0]
     u0 = jnp.zeros((0,), model.m0.dtype) if us is None else us[0]
     _check_output_shapes(model, model.m0, u0)
 
     def step(state, inputs):
-        return _step(model, state, inputs, return_jacobian)
+        return _step(model, state, inputs)
 
     final, outs = jax.lax.scan(step, _init(model), (ys, us, q_scale, Rs), length=N)
-    fr = FilterResult(outs[0], outs[1], outs[2], outs[3], final.log_likelihood)
-    return fr, (outs[4] if return_jacobian else None)
+    return FilterResult(*outs, final.log_likelihood)
 
 
 @eqx.filter_jit
 def _ekf_jit(model, ys, us, q_scale, Rs) -> FilterResult:
-    return _forward(model, ys, us, q_scale, Rs)[0]
+    return _forward(model, ys, us, q_scale, Rs)
 
 
 # ---------------------------------------------------------------------------------------

@@ -81,12 +81,12 @@ def _mean_step(ms_next, inputs):
 @eqx.filter_jit
 def _eks_jit(model, ys, us, q_scale, Rs) -> SmootherResult:
     model = model.astype(_dtype(model))
-    fr, _ = _forward(model, ys, us, q_scale, Rs)
+    fr = _forward(model, ys, us, q_scale, Rs)
     # Everything of the backward recursion that depends only on the forward pass (F_k, the
     # gains J_k with their Cholesky solves, and the future-independent part B_k of P^s_k) is
-    # computed for all k at once, batched; the sequential scan is left with two products.
-    # (Keeping F_k from the forward scan instead would add an output to that loop; measured,
-    # that alone makes XLA:CPU run the loop body's kernels concurrently, ~5x slower.)
+    # computed for all k at once, batched; the sequential scans are left with a few products.
+    # (F_k is recomputed rather than kept from the forward scan: an extra output of that loop
+    # alone makes XLA:CPU run its body's kernels concurrently, measured ~5x slower.)
     Js, Bs = _gains(
         model,
         fr.filtered_means[:-1],
