@@ -25,7 +25,8 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check jaxfusion tests benchmarks
 
 # Peers for the benchmarks.  dynamax pins an older jax, so it lives in its own venv and the
-# benchmarks call it in a subprocess; `particles` is pure Python and needs no extra deps.
+# benchmarks call it in a subprocess; `particles` goes into the main venv without its pinned
+# dependencies (it asks for numpy<2 but runs with ours), plus the two it imports: numba, joblib.
 REF_VENV := .venv-ref
 $(REF_VENV)/.installed:
 	test -x $(REF_VENV)/bin/python || $(PYTHON) -m venv $(REF_VENV)
@@ -34,6 +35,7 @@ $(REF_VENV)/.installed:
 	touch $@
 
 bench: $(STAMP) $(REF_VENV)/.installed
+	$(PY) -m pip install -q numba joblib
 	$(PY) -m pip install -q --no-deps particles
 	for f in benchmarks/*.py; do $(PY) $$f || exit 1; done
 
