@@ -306,8 +306,10 @@ def main(argv=None) -> None:
             }
             rows.append(row)
             print(f"particles lib n={n}: cpu median {t['cpu_median_us']:.0f} µs; ours x{ratio:.1f}")
-    except ImportError:
-        lib_notes.append("`particles` is not installed: no comparison.")
+    except ImportError as err:  # the peer is missing: say so loudly, in the output and notes
+        msg = f"`particles` could not be imported ({err}): no comparison (see `make bench`)."
+        print("WARNING:", msg, file=sys.stderr)
+        lib_notes.append(msg)
 
     notes = f"""
 µs per online step called from Python (NumPy in and out), one core (`sched_setaffinity`),
