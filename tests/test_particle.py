@@ -17,6 +17,7 @@ from jaxfusion.filters import resampling as rs
 from jaxfusion.filters.particle import (
     LOG_LIKELIHOOD_FLOOR,
     ParticleFilterResult,
+    _box_muller,
     _noise_factor,
     _psd_factor,
     particle_filter,
@@ -161,6 +162,25 @@ def test_degenerate_transition_noise(case):
     se = ratio.std(ddof=1) / np.sqrt(len(ratio))
     assert np.all(np.isfinite(r.means)) and np.all(np.isfinite(r.covs))
     assert abs(ratio.mean() - 1.0) < 4 * se + 1e-3, (ratio.mean(), se)
+
+
+def test_box_muller_draws_are_standard_normal():
+    """Odd and even row counts: each row passes a Kolmogorov-Smirnov test against N(0, 1)
+    (p > 1e-3 at fixed keys), and the sample covariance of the rows is I within 5 standard
+    errors."""
+    from scipy import stats
+
+    n = 20_000
+    for rows in (1, 2, 3, 6):
+        z = np.asarray(_box_muller(jax.random.PRNGKey(rows), rows, n, jnp.float64))
+        assert z.shape == (rows, n)
+        for row in z:
+            assert stats.kstest(row, "norm").pvalue > 1e-3
+        C = np.cov(z) if rows > 1 else np.array([[z.var()]])
+        assert np.abs(C - np.eye(rows)).max() < 5 * np.sqrt(2.0 / n)
+        assert np.abs(z.mean(axis=1)).max() < 5 / np.sqrt(n)
+    z32 = _box_muller(jax.random.PRNGKey(0), 2, 1000, jnp.float32)
+    assert z32.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(z32)))
 
 
 def test_constant_noise_map_is_shared():

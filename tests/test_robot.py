@@ -332,6 +332,52 @@ def test_accelerometer_equals_finite_difference_acceleration():
         np.testing.assert_allclose(R.accelerometer(r, q, qd, qdd), want, atol=1e-7)
 
 
+def test_accelerometer_equals_autodiff_point_acceleration():
+    """The closed form in sensor axes against the nested ``jvp``s of the sensor point's
+    position, rotated into sensor axes (random robots, mounts, angles and states)."""
+    rng = np.random.default_rng(11)
+    for _ in range(10):
+        r = random_robot(rng).replace(
+            acc_angle=rng.uniform(-np.pi, np.pi), acc_bias=rng.normal(size=2)
+        )
+        q, qd, qdd = random_q(rng), rng.normal(size=2) * 3, rng.normal(size=2) * 30
+        rhodd = point_acceleration(R.sensor_point, r, q, qd, qdd)
+        want = R.sensor_rotation(r, q) @ (rhodd + jnp.array([0.0, r.g])) + r.acc_bias
+        np.testing.assert_allclose(R.accelerometer(r, q, qd, qdd), want, rtol=1e-13, atol=1e-12)
+
+
+def test_spring_inverse_derivatives_equal_finite_differences():
+    """The implicit-function derivative of the spring inverse (``custom_jvp``) against central
+    differences in ``torque``, ``k`` and ``k3``, forward and reverse mode."""
+    r = DEFAULT
+    torque = jnp.array([3.0e3, -1.5e3])  # deflections of ~2-4 mrad: the cubic term matters
+
+    def fn(torque, k, k3):
+        return R.spring_inverse(r.replace(k=k, k3=k3), torque)
+
+    args = (torque, r.k, r.k3)
+    for i, a in enumerate(args):
+        J = jax.jacfwd(fn, argnums=i)(*args)
+        Jr = jax.jacrev(fn, argnums=i)(*args)
+        fd = np.zeros((2, 2))
+        for j in range(2):
+            e = np.zeros(2)
+            e[j] = 1e-6 * max(abs(float(a[j])), 1.0)
+            plus = [jnp.asarray(b) for b in args]
+            minus = list(plus)
+            plus[i], minus[i] = a + e, a - e
+            fd[:, j] = (fn(*plus) - fn(*minus)) / (2 * e[j])
+        np.testing.assert_allclose(J, fd, rtol=1e-6, atol=1e-12 * np.abs(fd).max())
+        np.testing.assert_allclose(Jr, J, rtol=1e-14, atol=0)
+    # second order: d2 delta / d torque2 = -6 k3 delta / (k + 3 k3 delta^2)^3
+    d = R.spring_inverse(r, torque)
+    want = -6 * r.k3 * d / (r.k + 3 * r.k3 * d**2) ** 3
+    got = jax.vmap(jax.hessian(lambda t, i: R.spring_inverse(r, t)[i]), (None, 0))(
+        torque, jnp.arange(2)
+    )
+    np.testing.assert_allclose(jnp.diagonal(jnp.diagonal(got, axis1=1, axis2=2)), want, rtol=1e-10)
+
+
 def test_accelerometer_angle_rotates_and_bias_adds():
     rng = np.random.default_rng(9)
     r0 = random_robot(rng)

@@ -369,6 +369,22 @@ _forward = _forward_rows
 _backward = _backward_rows
 
 
+def _box_muller(key, rows: int, n: int, dtype) -> Float[Array, "rows n"]:
+    r"""``(rows, n)`` independent standard normal draws by the Box–Muller transform,
+    :math:`z = \sqrt{-2 \log u_1}\,(\cos 2\pi u_2, \sin 2\pi u_2)`.
+
+    Used where the draws feed several elementwise consumers (the per-particle proposal): XLA
+    duplicates the polynomial of ``jax.random.normal``'s inverse error function into every
+    consumer fusion, whereas ``log``, ``cos`` and ``sin`` are computed once (measured, model 2
+    at 1000 particles: the filter step 535 -> 496 µs).
+    """
+    half = -(-rows // 2)
+    u = jax.random.uniform(key, (2, half, n), dtype)
+    radius = jnp.sqrt(-2.0 * jnp.log1p(-u[0]))  # 1 - u in (0, 1]
+    angle = (2.0 * math.pi) * u[1]
+    return jnp.concatenate([radius * jnp.cos(angle), radius * jnp.sin(angle)])[:rows]
+
+
 def _batched_gaussian(Hw: list, r: list, z: list, e: list | None):
     r"""The EKF proposal with one Jacobian per particle, in whitened noise coordinates.
 
@@ -441,12 +457,21 @@ def _propose_ekf(model, a, B, key, y, u, R, log_w, shared_a: bool, linearise_at:
         z = jax.random.normal(key, (nw, n), dtype).T  # (nw, n): the fast layout on CPU
         w, corr = _shared_gaussian(Hw, r, z, wh)
     else:
-        Ht = jnp.sum(wh.W[None, :, :, None] * Hw[:, None, :, :], axis=2)  # W H_w^i
-        rt = _mm(r, wh.W.T)
-        ze = jax.random.normal(key, (nw + (ny if nw > ny else 0), n), dtype)
+        # Batch-last from here: one transpose of the Jacobians and residuals to (ny, nw, n) and
+        # (ny, n), then whitening (W H_w^i, W r^i; W lower triangular, shared) and the
+        # per-particle algebra on rows of n values (measured: a (n, ny, ny, nw) broadcast
+        # product for the whitening cost twice the whole per-particle algebra).
+        HwT = jnp.transpose(Hw, (1, 2, 0))
+        rT = r.T
+        Wl = [[wh.W[k, m] for m in range(k + 1)] for k in range(ny)]
+        Ht = [
+            [sum(Wl[k][m] * HwT[m, j] for m in range(k + 1)) for j in range(nw)] for k in range(ny)
+        ]
+        rt = [sum(Wl[k][m] * rT[m] for m in range(k + 1)) for k in range(ny)]
+        ze = _box_muller(key, nw + (ny if nw > ny else 0), n, dtype)
         w, corr = _batched_gaussian(
-            [[Ht[:, k, j] for j in range(nw)] for k in range(ny)],
-            [rt[:, k] for k in range(ny)],
+            Ht,
+            rt,
             [ze[j] for j in range(nw)],
             [ze[nw + k] for k in range(ny)] if nw > ny else None,
         )

@@ -20,8 +20,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from .._fusion import sincos
 from .._types import Array, Float
-from .kinematics import _matvec2, _rot, point_acceleration, sensor_point
+from .kinematics import _matvec2, _rot, arm_trig, sensor_point
 from .params import TwoLinkFlexible
 
 
@@ -42,9 +43,29 @@ def accelerometer(
         robot: parameters (mount ``acc_pos``, ``acc_angle``, ``acc_bias``, gravity ``g``).
         qa, qda, qdda: arm angles, velocities and accelerations, each ``(2,)``.
     """
-    rhodd = point_acceleration(sensor_point, robot, qa, qda, qdda)
-    g_b = jnp.stack([jnp.zeros_like(robot.g), robot.g])
-    return _matvec2(sensor_rotation(robot, qa), rhodd + g_b) + robot.acc_bias
+    # Written in sensor axes, where every term is a fixed vector turned by one angle:
+    # ``R_{b/s}`` turns a base direction at angle ``phi`` to ``phi - theta`` with
+    # ``theta = q1 + q2 + acc_angle``, so link 1 appears at ``-(q2 + acc_angle)``, link 2 at
+    # ``-acc_angle`` and gravity ``(0, g)`` at ``90° - theta``.  With ``e(a) = (cos a, sin a)``,
+    # ``n(a) = (-sin a, cos a)`` and ``acc_pos = (p_a, p_b)``:
+    #   rhodd = l1 (qdd1 n(q1) - qd1^2 e(q1))
+    #         + p_a (qdd12 n(q12) - qd12^2 e(q12)) - p_b (qdd12 e(q12) + qd12^2 n(q12)).
+    # Two sines and two cosines of the arm angles (:func:`~jaxfusion.robot.kinematics.arm_trig`)
+    # instead of the nested ``jvp``s of :func:`~jaxfusion.robot.kinematics.point_acceleration`
+    # (to which it is equal; tested).
+    _, _, s2, c2, s12, c12 = arm_trig(qa)
+    sa, ca = sincos(robot.acc_angle)
+    sb, cb = s2 * ca + c2 * sa, c2 * ca - s2 * sa  # beta = q2 + acc_angle
+    st, ct = s12 * ca + c12 * sa, c12 * ca - s12 * sa  # theta = q1 + q2 + acc_angle
+    w1, w12 = qda[0], qda[0] + qda[1]
+    a1, a12 = qdda[0], qdda[0] + qdda[1]
+    l1 = robot.l[0]
+    pa, pb = robot.acc_pos[0], robot.acc_pos[1]
+    c1, c2 = l1 * a1, l1 * w1 * w1  # link 1: tangential and centripetal
+    t12, r12 = pa * a12 - pb * w12 * w12, pb * a12 + pa * w12 * w12  # link 2, in link axes
+    y_x = c1 * sb - c2 * cb + t12 * sa - r12 * ca + robot.g * st
+    y_z = c1 * cb + c2 * sb + t12 * ca + r12 * sa + robot.g * ct
+    return jnp.stack([y_x, y_z]) + robot.acc_bias
 
 
 def arm_acceleration_from_accelerometer(

@@ -16,11 +16,13 @@ against an energy balance.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 
 from .._types import Array, Float
-from .kinematics import _matvec2
+from .kinematics import _matvec2, arm_trig
 from .params import TwoLinkFlexible
 
 
@@ -36,7 +38,7 @@ def mass_matrix(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[Array, "
     l1 = robot.l[0]
     c1, c2 = robot.lc[0], robot.lc[1]
     I1, I2 = robot.Ic[0], robot.Ic[1]
-    cq2 = jnp.cos(qa[1])
+    cq2 = arm_trig(qa)[3]
     m22 = I2 + m2 * c2**2
     m12 = m22 + m2 * l1 * c2 * cq2
     m11 = I1 + m1 * c1**2 + m2 * l1**2 + m22 + 2 * m2 * l1 * c2 * cq2
@@ -49,7 +51,7 @@ def coriolis(robot: TwoLinkFlexible, qa: Float[Array, "2"], qda: Float[Array, "2
     With :math:`h = m_2 l_1 l_{c2} \sin q_2`:
     :math:`C = (-h (2\dot q_1 \dot q_2 + \dot q_2^2),\; h \dot q_1^2)`.
     """
-    h = robot.m[1] * robot.l[0] * robot.lc[1] * jnp.sin(qa[1])
+    h = robot.m[1] * robot.l[0] * robot.lc[1] * arm_trig(qa)[2]
     return jnp.stack([-h * (2 * qda[0] * qda[1] + qda[1] ** 2), h * qda[0] ** 2])
 
 
@@ -60,9 +62,9 @@ def gravity(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[Array, "2"]:
     :math:`G_2 = m_2 l_{c2} g \cos(q_1+q_2)`.
     """
     g = robot.g
-    c12 = jnp.cos(qa[0] + qa[1])
+    _, c1, _, _, _, c12 = arm_trig(qa)
     g2 = robot.m[1] * robot.lc[1] * g * c12
-    g1 = (robot.m[0] * robot.lc[0] + robot.m[1] * robot.l[0]) * g * jnp.cos(qa[0]) + g2
+    g1 = (robot.m[0] * robot.lc[0] + robot.m[1] * robot.l[0]) * g * c1 + g2
     return jnp.stack([g1, g2])
 
 
@@ -72,16 +74,35 @@ def spring(robot: TwoLinkFlexible, delta: Float[Array, "2"]) -> Float[Array, "2"
 
 
 def spring_inverse(robot: TwoLinkFlexible, torque: Float[Array, "2"], iters: int = 6):
-    """Deflection ``delta`` with ``T(delta) = torque`` (Newton from the linear guess).
+    r"""Deflection ``delta`` with ``T(delta) = torque`` (Newton from the linear guess).
 
     ``T`` is strictly increasing, so the solution is unique; six Newton steps reach machine
-    precision for deflections well beyond the gearbox's working range.
+    precision for deflections well beyond the gearbox's working range.  Derivatives (with
+    respect to ``torque``, ``k`` and ``k3``) come from the implicit function theorem rather
+    than by differentiating the iteration: :math:`T(\delta) = \tau` gives
+    :math:`d\delta = (d\tau - \delta\, dk - \delta^3 dk_3) / (k + 3 k_3 \delta^2)`, one
+    division per tangent however many Newton steps the value took.
     """
-    delta = torque / robot.k
+    return _cubic_spring_root(robot.k, robot.k3, torque, iters)
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _cubic_spring_root(k, k3, torque, iters):
+    """The root ``delta`` of ``k delta + k3 delta^3 = torque`` by Newton's method."""
+    delta = torque / k
     for _ in range(iters):
-        r = spring(robot, delta) - torque
-        delta = delta - r / (robot.k + 3 * robot.k3 * delta**2)
+        r = k * delta + k3 * delta**3 - torque
+        delta = delta - r / (k + 3 * k3 * delta**2)
     return delta
+
+
+@_cubic_spring_root.defjvp
+def _cubic_spring_root_jvp(iters, primals, tangents):
+    k, k3, torque = primals
+    dk, dk3, dtorque = tangents
+    delta = _cubic_spring_root(k, k3, torque, iters)
+    slope = k + 3 * k3 * delta**2
+    return delta, (dtorque - delta * dk - delta**3 * dk3) / slope
 
 
 def damping(robot: TwoLinkFlexible, ddelta: Float[Array, "2"]) -> Float[Array, "2"]:

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from .._checks import as_array, is_concrete
+from .._fusion import sincos
 from .._types import Array, Float
 from .params import TwoLinkFlexible
 
@@ -34,6 +35,18 @@ def _matvec2(A: Float[Array, "2 2"], v: Float[Array, "2"]) -> Float[Array, "2"]:
     """``A @ v`` for a 2x2 ``A``, written elementwise: XLA fuses it with its neighbours instead
     of calling a matrix-product kernel for four multiplications (also under ``jacfwd``)."""
     return A[:, 0] * v[0] + A[:, 1] * v[1]
+
+
+def arm_trig(qa: Float[Array, "2"]) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """``(sin q1, cos q1, sin q2, cos q2, sin q12, cos q12)`` with ``q12 = q1 + q2``.
+
+    Two sines and two cosines (:func:`jaxfusion._fusion.sincos`, materialised once per state
+    under ``vmap``); ``q12``'s by the angle-addition formulas.  The arm's dynamics and sensor
+    models take their trigonometry from here.
+    """
+    s, c = sincos(qa)
+    s1, s2, c1, c2 = s[0], s[1], c[0], c[1]
+    return s1, c1, s2, c2, s1 * c2 + c1 * s2, c1 * c2 - s1 * s2
 
 
 def elbow(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[Array, "2"]:
