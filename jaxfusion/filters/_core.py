@@ -312,12 +312,16 @@ def measurement_update(
     S = _symmetrise(_mm(HP, H.T) + R)  # S = H P H^T + R = L L^T
     ny = S.shape[0]
     if 0 < ny <= _UNROLL_MAX:
-        # Unrolled: the factor stays a list of scalars and the solves work on rows of [HP | r],
-        # so no matrix is stacked only to be sliced again (each such round trip is a kernel).
+        # Unrolled: the factor stays a list of scalars and the solves work on the rows of HP
+        # and the entries of r, so no matrix is stacked only to be sliced again (each such
+        # round trip is a kernel).  The gain and the innovation are substituted separately:
+        # concatenating the rows [HP_i | r_i] to share one substitution made four extra
+        # kernels (measured: model 1's EKF step 4.9 -> 4.5 µs without them).
         L, inv_d, log_d = _cholesky_entries(S)
-        W = _forward_rows(L, inv_d, [jnp.concatenate([HP[i], r[i : i + 1]]) for i in range(ny)])
-        Kt = jnp.stack(_backward_rows(L, inv_d, [w[:-1] for w in W]))  # S^{-1} H P = K^T
-        z = jnp.stack([w[-1] for w in W])
+        W = _forward_rows(L, inv_d, [HP[i] for i in range(ny)])
+        Kt = jnp.stack(_backward_rows(L, inv_d, W))  # S^{-1} H P = K^T
+        z = _forward_rows(L, inv_d, [r[i] for i in range(ny)])  # L^{-1} r, entries
+        z_sq = sum(zi * zi for zi in z)
         log_det_half = 0.5 * sum(log_d)
     else:
         L = _cholesky(S)
@@ -325,12 +329,13 @@ def measurement_update(
         W = _solve_lower(L, jnp.concatenate([HP, r[:, None]], axis=1))
         Kt = _solve_lower_T(L, W[:, :-1])  # S^{-1} H P = K^T
         z = W[:, -1]
+        z_sq = jnp.sum(z * z)
         log_det_half = jnp.sum(jnp.log(jnp.diagonal(L)))
 
     K = Kt.T
     m_post = m + _mm(K, r)
     A = jnp.eye(m.shape[0], dtype=P.dtype) - _mm(K, H)
     P_post = _symmetrise(_mm(_mm(A, P), A.T) + _mm(_mm(K, R), Kt))
-    log_lik = -0.5 * jnp.sum(z * z) - log_det_half
+    log_lik = -0.5 * z_sq - log_det_half
     log_lik = log_lik - 0.5 * _LOG_2PI * jnp.sum(o)
     return m_post, P_post, log_lik
