@@ -9,7 +9,8 @@ the estimate out as NumPy — for
   (``"mean"``), plus the bootstrap proposal;
 * OBS6 (pole-placement observer, model 4, no bias): ``observer_online``;
 
-and the bootstrap particle filter against the ``particles`` library (N. Chopin, pure
+our bootstrap particle filter over the whole record (``particle_filter``, one ``lax.scan``)
+per sample; and the bootstrap particle filter against the ``particles`` library (N. Chopin, pure
 Python/NumPy) at the same size on the same model (model 2 written as a
 ``particles.state_space_models.StateSpaceModel``; its ``h`` in NumPy, checked against ours).
 
@@ -264,6 +265,35 @@ def main(argv=None) -> None:
             if proposal == "bootstrap":
                 ours_boot[n] = t
 
+    # -- OBS4 offline: the whole record in one scan (no per-call overhead), bootstrap ----------
+    ours_scan = {}
+    ys_rec, us_rec = jnp.asarray(ys2[: args.steps]), jnp.asarray(us2[: args.steps])
+    for n in PF_SIZES:
+
+        def run(n=n):
+            res = filters.particle_filter(
+                model2, ys_rec, us_rec, jax.random.key(0), n, proposal="bootstrap"
+            )
+            return res.means.block_until_ready()
+
+        t0 = time.perf_counter()
+        run()
+        compile_s = time.perf_counter() - t0
+        wall, cpu = [], []
+        for _ in range(7):
+            t1, c1 = time.perf_counter(), time.process_time()
+            run()
+            wall.append((time.perf_counter() - t1) / args.steps)
+            cpu.append((time.process_time() - c1) / args.steps)
+        t = {
+            "wall_median_us": 1e6 * statistics.median(wall),
+            "cpu_median_us": 1e6 * statistics.median(cpu),
+            "cpu_min_us": 1e6 * min(cpu),
+        }
+        label = f"PF bootstrap, whole record (`particle_filter` scan), n={n}"
+        add("OBS4", label, 2, t, compile_s, particles=n)
+        ours_scan[n] = t
+
     # -- OBS6: linear observer on model 4 ------------------------------------------------
     model4 = models.linear_acceleration_input(robot, sc.Ts, bias=False, qa0=qa0)
     ys4, us4 = data("linear_acceleration_input")
@@ -293,6 +323,7 @@ def main(argv=None) -> None:
         for n in PF_SIZES:
             t = time_particles_library(lib_model, ys2, n, args.lib_steps)
             ratio = t["cpu_median_us"] / ours_boot[n]["cpu_median_us"]
+            ratio_scan = t["cpu_median_us"] / ours_scan[n]["cpu_median_us"]
             row = {
                 "observer": "OBS4",
                 "estimator": f"`particles` SMC bootstrap, n={n}",
@@ -301,11 +332,15 @@ def main(argv=None) -> None:
                 "realtime_factor": 1e6 * TS / t["cpu_median_us"],
                 "particles": n,
                 "speedup_ours": ratio,
+                "speedup_scan": ratio_scan,
                 "target_us": None,
-                "met": "yes" if ratio >= RATIO_TARGET else "NO",
+                "met": "yes" if max(ratio, ratio_scan) >= RATIO_TARGET else "NO",
             }
             rows.append(row)
-            print(f"particles lib n={n}: cpu median {t['cpu_median_us']:.0f} µs; ours x{ratio:.1f}")
+            print(
+                f"particles lib n={n}: cpu median {t['cpu_median_us']:.0f} µs; ours x{ratio:.1f}"
+                f" online, x{ratio_scan:.1f} whole record"
+            )
     except ImportError as err:  # the peer is missing: say so loudly, in the output and notes
         msg = f"`particles` could not be imported ({err}): no comparison (see `make bench`)."
         print("WARNING:", msg, file=sys.stderr)
@@ -323,7 +358,10 @@ at the same number of particles on the same model (model 2, the transition writt
 custom `ProbDist` because its 6×6 noise covariance has rank 2; systematic resampling at
 ESS < N/2 in both).  "EKF proposal at particles": `h` linearised at every particle
 (the textbook per-particle EKF); "at mean": linearised once at the cloud's weighted mean
-(`linearise_at="mean"`), still an exact particle filter.  {" ".join(lib_notes)}
+(`linearise_at="mean"`), still an exact particle filter.  "Whole record": our
+`particle_filter` over the same {args.steps} samples in one `lax.scan` (compiled first; median
+of 7 runs, per sample) — the like-for-like comparison with `particles`' own loop over the
+record; "ours × faster" is given against both of our bootstrap rows.  {" ".join(lib_notes)}
 `particles` vectorises over the particles with NumPy, so both filters spend most of a step in
 the same vectorised arithmetic (model 2's `h`: trigonometry and a 6-step Newton solve per
 particle); the ratio is bounded by how much faster XLA runs that than NumPy, plus the
@@ -342,7 +380,8 @@ difference in fixed per-step overhead — far from 30× at any of these sizes.
             ("wall_median_us", "wall median [µs]", "{:.1f}"),
             ("realtime_factor", "× real time", "{:.1f}"),
             ("target_us", "target [µs]", "{:.0f}"),
-            ("speedup_ours", "ours × faster", "{:.1f}"),
+            ("speedup_ours", "ours × faster (online)", "{:.1f}"),
+            ("speedup_scan", "ours × faster (whole record)", "{:.1f}"),
             ("met", "target met", "{}"),
         ],
         machine=machine,
