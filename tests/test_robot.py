@@ -346,6 +346,29 @@ def test_accelerometer_equals_autodiff_point_acceleration():
         np.testing.assert_allclose(R.accelerometer(r, q, qd, qdd), want, rtol=1e-13, atol=1e-12)
 
 
+def test_arm_trig_equals_sines_and_cosines():
+    from jaxfusion.robot.kinematics import arm_trig
+
+    q = random_q(np.random.default_rng(3), 7)
+    got = jax.vmap(arm_trig)(q)
+    q12 = q[:, 0] + q[:, 1]
+    want = (np.sin(q[:, 0]), np.cos(q[:, 0]), np.sin(q[:, 1]), np.cos(q[:, 1]))
+    want = want + (np.sin(q12), np.cos(q12))
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=0, atol=1e-15)
+    # derivatives as of the plain functions (forward and reverse, through the custom rule)
+    J = jax.jacfwd(lambda q: jnp.stack(arm_trig(q)))(q[0])
+    Jr = jax.jacrev(lambda q: jnp.stack(arm_trig(q)))(q[0])
+    ref = jax.jacfwd(
+        lambda q: jnp.stack(
+            [jnp.sin(q[0]), jnp.cos(q[0]), jnp.sin(q[1]), jnp.cos(q[1]),
+             jnp.sin(q[0] + q[1]), jnp.cos(q[0] + q[1])]
+        )
+    )(q[0])  # fmt: skip
+    np.testing.assert_allclose(J, ref, atol=1e-15)
+    np.testing.assert_allclose(Jr, ref, atol=1e-15)
+
+
 def test_spring_inverse_derivatives_equal_finite_differences():
     """The implicit-function derivative of the spring inverse (``custom_jvp``) against central
     differences in ``torque``, ``k`` and ``k3``, forward and reverse mode."""

@@ -70,7 +70,11 @@ def gravity(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[Array, "2"]:
 
 def spring(robot: TwoLinkFlexible, delta: Float[Array, "2"]) -> Float[Array, "2"]:
     """Gearbox spring torque ``T(delta) = k delta + k3 delta^3``, ``delta = q_a - q_m^a``."""
-    return robot.k * delta + robot.k3 * delta**3
+    return _cubic_spring(robot.k, robot.k3, delta)
+
+
+def _cubic_spring(k, k3, delta):
+    return k * delta + k3 * delta**3
 
 
 def spring_inverse(robot: TwoLinkFlexible, torque: Float[Array, "2"], iters: int = 6):
@@ -91,7 +95,7 @@ def _cubic_spring_root(k, k3, torque, iters):
     """The root ``delta`` of ``k delta + k3 delta^3 = torque`` by Newton's method."""
     delta = torque / k
     for _ in range(iters):
-        r = k * delta + k3 * delta**3 - torque
+        r = _cubic_spring(k, k3, delta) - torque
         delta = delta - r / (k + 3 * k3 * delta**2)
     return delta
 
