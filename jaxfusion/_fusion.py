@@ -30,6 +30,8 @@ def _through_conditional(x):
     """``x``, computed into a buffer: the result of a conditional.  The predicate is false only
     for a NaN first element, and then the other branch returns ``x * 1``, the same values;
     the two branches must differ in form, or XLA merges them and drops the conditional."""
+    if x.size == 0 or not jnp.issubdtype(x.dtype, jnp.inexact):
+        return x  # nothing to compute once (empty), or no float to route (ints, bools)
     flat = x.reshape(-1)
     return jax.lax.cond(flat[0] == flat[0], lambda v: v, lambda v: v * 1, x)
 
@@ -54,7 +56,7 @@ def materialise(x: jax.Array) -> jax.Array:
     """Identity that, under ``vmap`` on a CPU, makes XLA compute ``x`` once (module docstring).
 
     Args:
-        x: any array (one floating-point array; for several, call it on each or stack them).
+        x: an array; only a non-empty floating-point one is routed (others pass unchanged).
 
     Returns:
         ``x``.  Its derivative is the identity (tangents are not materialised).

@@ -50,6 +50,11 @@ def test_materialise_is_the_identity_with_identity_derivative():
         jax.vmap(jax.jacfwd(jnp.sin))(x),
         rtol=1e-15,
     )
+    # integers, booleans and empty arrays pass unchanged (no conditional to route them)
+    for v in (jnp.arange(6).reshape(2, 3), jnp.ones((2, 3), bool), jnp.zeros((2, 0))):
+        out = jax.jit(jax.vmap(materialise))(v)
+        assert out.dtype == v.dtype and out.shape == v.shape
+        np.testing.assert_array_equal(out, v)
     # NaN first element: the other branch, the same values
     y = x.at[0, 0].set(jnp.nan)
     np.testing.assert_array_equal(jax.jit(jax.vmap(materialise))(y), y)
