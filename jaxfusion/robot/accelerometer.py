@@ -13,6 +13,11 @@ Sensor x runs along link 2 (joint 2 → tool), sensor z along the normal (x turn
 +z), both turned by ``acc_angle``; ``R_{b/s}`` rotates base components into sensor axes, i.e.
 it is the transpose of the rotation by ``q_1 + q_2 + acc_angle``.  At rest the reading has
 norm ``g`` and points "up" in sensor axes (at ``q_a = 0``, ``acc_angle = 0``: ``(0, g)``).
+
+:func:`accelerometer` evaluates this in closed form in sensor axes (two sines and two cosines
+of the arm angles, cheap under ``vmap`` over particles or runs); ``tests/test_robot.py`` checks
+it against :func:`~jaxfusion.robot.kinematics.point_acceleration` (nested ``jvp``s of the
+sensor point) and against finite differences of the sensor point's path.
 """
 
 from __future__ import annotations
