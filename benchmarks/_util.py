@@ -6,7 +6,7 @@ Usage from a script in ``benchmarks/``::
 
     from _util import machine_info, time_jitted, write_results
 
-    t = time_jitted(fn, *args, repeats=7)  # compile_s, median_s, min_s, runs_s, cpu_median_s
+    t = time_jitted(fn, *args, repeats=7)  # compile_s, median_s, min_s, runs_s, cpu_*_s
     # or, to keep the compiled function: compiled, s = compile_timed(fn, *args);
     # t = time_runs(compiled, *args)
     write_results("name", rows, title="...", columns=[("key", "header", "{:.3f}"), ...])
@@ -92,8 +92,9 @@ def compile_timed(fn: Callable, *args) -> tuple[Callable, float]:
 def time_runs(compiled: Callable, *args, repeats: int = 7) -> dict:
     """One warm-up call, then ``repeats`` timed calls, each ended by ``block_until_ready`` on
     the whole output.  Returns ``median_s``, ``min_s`` and ``runs_s`` (wall clock) and
-    ``cpu_median_s`` (CPU time of this process, all threads: on a machine shared with other
-    work, and pinned to one core, it is the better estimate of the uncontended run time)."""
+    ``cpu_median_s`` / ``cpu_min_s`` (CPU time of this process, all threads: on a machine
+    shared with other work, and pinned to one core, it is the better estimate of the
+    uncontended run time)."""
     import jax
 
     if repeats < 1:
@@ -110,6 +111,7 @@ def time_runs(compiled: Callable, *args, repeats: int = 7) -> dict:
         "min_s": min(runs),
         "runs_s": runs,
         "cpu_median_s": statistics.median(cpu),
+        "cpu_min_s": min(cpu),
     }
 
 

@@ -32,7 +32,7 @@ import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _util import machine_info, one_core, write_results  # noqa: E402
+from _util import machine_info, one_core, time_jitted, write_results  # noqa: E402
 
 one_core()  # before NumPy and JAX start their thread pools
 
@@ -269,27 +269,19 @@ def main(argv=None) -> None:
     ours_scan = {}
     ys_rec, us_rec = jnp.asarray(ys2[: args.steps]), jnp.asarray(us2[: args.steps])
     for n in PF_SIZES:
-
-        def run(n=n):
-            res = filters.particle_filter(
-                model2, ys_rec, us_rec, jax.random.key(0), n, proposal="bootstrap"
-            )
-            return res.means.block_until_ready()
-
-        t0 = time.perf_counter()
-        run()
-        compile_s = time.perf_counter() - t0
-        wall, cpu = [], []
-        for _ in range(7):
-            t1, c1 = time.perf_counter(), time.process_time()
-            run()
-            wall.append((time.perf_counter() - t1) / args.steps)
-            cpu.append((time.process_time() - c1) / args.steps)
+        fn = lambda y, u, n=n: (
+            filters.particle_filter(  # noqa: E731
+                model2, y, u, jax.random.key(0), n, proposal="bootstrap"
+            ).means
+        )
+        r = time_jitted(fn, ys_rec, us_rec)
+        per = 1e6 / args.steps
         t = {
-            "wall_median_us": 1e6 * statistics.median(wall),
-            "cpu_median_us": 1e6 * statistics.median(cpu),
-            "cpu_min_us": 1e6 * min(cpu),
+            "wall_median_us": per * r["median_s"],
+            "cpu_median_us": per * r["cpu_median_s"],
+            "cpu_min_us": per * r["cpu_min_s"],
         }
+        compile_s = r["compile_s"]
         label = f"PF bootstrap, whole record (`particle_filter` scan), n={n}"
         add("OBS4", label, 2, t, compile_s, particles=n)
         ours_scan[n] = t
