@@ -117,6 +117,33 @@ def test_online_update_keeps_state_numpy_in_and_out_and_compiles_lazily():
         filt.update(ys[0], np.zeros(3))
 
 
+def test_online_state_assignment_and_the_packed_update_agree_with_the_pure_step():
+    model, ys, us = pendulum()
+    fr = ekf(model, ys, us)
+    filt = ekf_online(model, nu=1)
+    state = filt.initial_state
+    for k in range(10):  # pure steps to the middle of the record
+        state, _, _ = filt.step(state, ys[k], us[k])
+    filt.state = state  # update() continues from an assigned state
+    got = filt.state
+    _close(got.mean, state.mean, 0)
+    _close(got.cov, state.cov, 0)
+    _close(got.log_likelihood, state.log_likelihood, 0)
+    assert int(got.step) == 10
+    for k in range(10, 20):
+        m = filt.update(ys[k], us[k])
+        _close(m, fr.filtered_means[k])
+    st = filt.state
+    _close(st.mean, fr.predicted_means[20])
+    _close(st.cov, fr.predicted_covs[20])
+    assert int(st.step) == 20 and st.step.dtype == jnp.int32
+    if jax.default_backend() == "cpu":  # the packed step compiles to one kernel (_fusion)
+        assert 'xla_cpu_small_call="true"' in filt._compiled_packed.as_text()
+    filt.reset(state)  # reset to an explicit state, too
+    _close(filt.update(ys[10], us[10]), fr.filtered_means[10])
+    assert int(filt.state.step) == 11
+
+
 def test_online_model1_on_sim1_and_float32(sim1):
     log = sim1.log
     ys, us = np.asarray(log.y[:200]), np.asarray(log.u[:200])

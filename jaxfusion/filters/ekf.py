@@ -369,11 +369,19 @@ class OnlineEKF(OnlineArgs):
     :func:`ekf_step` where the model changes between calls, or for ``q_scale`` / a per-step
     ``R``.
 
+    Latency: a call's cost is mostly JAX's dispatch, which grows with the number of arrays
+    crossing into and out of the executable (~2 µs each, measured).  :meth:`update` therefore
+    runs a second executable of the same step on one *packed* state vector
+    ``[m_{k|k} | m_{k+1|k} | vec P_{k+1|k} | log-likelihood]`` and one ``[y | u]`` vector (one
+    array in each way besides the state; the step counter is kept in Python), compiled as
+    one kernel on CPU.  :attr:`state` unpacks it into an :class:`EKFState` on access.
+
     Attributes:
         model: the model, cast to the working ``dtype``.
         dtype: working floating dtype.
         initial_state: :class:`EKFState` holding the prior ``N(m0, P0)`` of ``x_0``.
-        state: the current state of :meth:`update` (starts at ``initial_state``).
+        state: the current state of :meth:`update` (starts at ``initial_state``; assigning an
+            :class:`EKFState` sets it).
         nu: input size the step was compiled for (``None`` until the first call if not given).
     """
 
@@ -383,16 +391,43 @@ class OnlineEKF(OnlineArgs):
         model.check()
         self._setup(model, _dtype(model) if dtype is None else dtype, _init, nu)
 
+    @property
+    def state(self) -> EKFState:
+        nx = self.model.nx
+        s = self._packed_state
+        cov = s[2 * nx : 2 * nx + nx * nx].reshape(nx, nx)
+        return EKFState(s[nx : 2 * nx], cov, s[-1], jnp.asarray(self._step_count, jnp.int32))
+
+    @state.setter
+    def state(self, state: EKFState) -> None:
+        mean = jnp.asarray(state.mean, self.dtype)
+        ll = jnp.asarray(state.log_likelihood, self.dtype)
+        cov = jnp.asarray(state.cov, self.dtype).reshape(-1)
+        self._packed_state = jnp.concatenate([mean, mean, cov, ll[None]])
+        self._step_count = int(state.step)
+
     def _compile(self, nu: int) -> None:
         if nu < 0:
             raise ValueError(f"nu must be >= 0, got {nu}")
-        model, dtype, ny = self.model, self.dtype, self.model.ny
+        model, dtype, ny, nx = self.model, self.dtype, self.model.ny, self.model.nx
         _check_output_shapes(model, model.m0, jnp.zeros((nu,), dtype))
 
         def step(state, y, u):
             return _ekf_online_step(model, state, y, u)
 
-        self._compiled = aot_compile(step, self.initial_state, ny, nu, dtype)
+        def packed_step(s, yu):  # s as in the class docstring, yu = [y | u]
+            cov = s[2 * nx : 2 * nx + nx * nx].reshape(nx, nx)
+            state = EKFState(s[nx : 2 * nx], cov, s[-1], jnp.zeros((), jnp.int32))
+            new, m_f, _ = _ekf_online_step(model, state, yu[:ny], yu[ny:])
+            return jnp.concatenate([m_f, new.mean, new.cov.reshape(-1), new.log_likelihood[None]])
+
+        self._compiled = aot_compile(one_kernel(step), self.initial_state, ny, nu, dtype)
+        spec = jax.ShapeDtypeStruct
+        self._compiled_packed = (
+            jax.jit(one_kernel(packed_step))
+            .lower(spec((2 * nx + nx * nx + 1,), dtype), spec((ny + nu,), dtype))
+            .compile()
+        )
         self.nu = nu
 
     def step(
@@ -407,6 +442,14 @@ class OnlineEKF(OnlineArgs):
         """
         y, u = self._args(y, u)
         return self._compiled(state, y, u)
+
+    def update(self, y: Float[Array, " ny"], u: Float[Array, " nu"] | None = None) -> np.ndarray:
+        """Advance :attr:`state` by one sample (the packed executable); return the filtered
+        mean ``(nx,)`` as NumPy (read-only)."""
+        y, u = self._args(y, u)
+        self._packed_state = self._compiled_packed(self._packed_state, np.concatenate((y, u)))
+        self._step_count += 1
+        return np.asarray(self._packed_state)[: self.model.nx]
 
 
 def _ekf_online_step(model, state, y, u):
