@@ -459,6 +459,38 @@ def test_measurement_update_and_predict_contract():
     _close(P1, Fref @ P @ Fref.T + Qx)
 
 
+def test_float32_update_of_an_ill_conditioned_prior_keeps_the_small_posterior_accurate():
+    # Encoder-like sensors: the posterior variance along the measured directions is orders of
+    # magnitude below the prior's.  The factored Joseph form keeps it accurate in float32 (its
+    # errors are attenuated by I - KH on both sides); expanded forms such as P - K H P
+    # (+ correction) cancel catastrophically there (measured: relative errors ~1, negative
+    # eigenvalues), so this pins the form of the update.
+    rng = np.random.default_rng(0)
+    nx, ny = 8, 4
+    worst_err, worst_eig = 0.0, np.inf
+    for _ in range(40):
+        Hm = np.zeros((ny, nx))
+        Hm[0, 2] = Hm[1, 3] = 1.0
+        Hm[2:] = rng.standard_normal((2, nx))
+        A = rng.standard_normal((nx, nx))
+        P = A @ A.T * 10 ** rng.uniform(-1, 2) + np.eye(nx)
+        R = np.diag([10 ** rng.uniform(-5, -3)] * 2 + [10 ** rng.uniform(-3, -1)] * 2)
+        m = rng.standard_normal(nx)
+        y = Hm @ m + 0.01 * rng.standard_normal(ny)
+        h = lambda x, u, Hm=Hm: jnp.asarray(Hm, x.dtype) @ x
+        K = np.linalg.solve(Hm @ P @ Hm.T + R, Hm @ P).T  # float64 reference, Joseph form
+        Aj = np.eye(nx) - K @ Hm
+        Pref = Aj @ P @ Aj.T + K @ R @ K.T
+        f32 = lambda a: jnp.asarray(a, jnp.float32)
+        _, P32, _ = measurement_update(f32(m), f32(P), f32(y), h, f32(np.zeros(0)), f32(R))
+        d = np.sqrt(np.diag(Pref))
+        C = np.asarray(P32, np.float64) / np.outer(d, d)  # scaled to unit diagonal
+        worst_err = max(worst_err, np.abs(C - Pref / np.outer(d, d)).max())
+        worst_eig = min(worst_eig, np.linalg.eigvalsh(C).min())
+    assert worst_err < 1e-3, worst_err  # Joseph: ~1e-5; expanded forms: ~1
+    assert worst_eig > 0, worst_eig
+
+
 def test_structure_aware_value_and_jacobian_is_used():
     model, ys, us = pendulum_problem(seed=4)
     calls = {"n": 0}
