@@ -1,5 +1,6 @@
-r"""Control over how XLA:CPU compiles the filters: :func:`materialise`, :func:`sincos` and
-:func:`one_kernel`.
+r"""Control over how XLA:CPU compiles the filters: :func:`materialise`, :func:`sincos`,
+:func:`small_matmul` and :func:`one_kernel` (used by the filters and by the models' functions,
+hence here, below both).
 
 Why this exists.  XLA:CPU fuses elementwise producers into their consumers and emits a fusion
 as one loop over the elements of its *output*; every output element evaluates the expressions
@@ -45,7 +46,7 @@ from jax._src.interpreters import partial_eval as pe  # dce_jaxpr: no public equ
 from jax.interpreters import batching, mlir
 from jaxlib.mlir import ir
 
-__all__ = ["materialise", "one_kernel", "sincos"]
+__all__ = ["materialise", "one_kernel", "sincos", "small_matmul"]
 
 
 def _through_conditional(x):
@@ -110,6 +111,72 @@ def _sincos_jvp(primals, tangents):
     (a,), (da,) = primals, tangents
     s, c = sincos(a)
     return (s, c), (c * da, -s * da)
+
+
+# ---------------------------------------------------------------------------------------
+# Small matrix products.  On the state sizes of this toolkit (nx ~ 4..8) XLA:CPU runs every
+# ``dot`` as a separate library call whose fixed cost dwarfs the arithmetic, and batched
+# (under ``vmap``) tiny dots are slow as well.  Below these sizes we write ``A @ B`` as a sum of
+# ``k`` outer products, elementwise: XLA fuses it into one loop, fast alone and batched, and it
+# never rounds float32 through TF32 on GPUs.  Its tangent uses ordinary matmuls (``custom_jvp``)
+# so that reverse mode transposes dots, not a long chain of slices, and compiles quickly.
+# ---------------------------------------------------------------------------------------
+_MM_MAX = 512  # m * k * n up to which A @ B is written elementwise (nx <= 8; measured)
+_MM_K_MAX = 16  # ... and inner dimension k up to which
+
+
+def _matmul(A, B):
+    return jnp.matmul(A, B, precision=jax.lax.Precision.HIGHEST)
+
+
+@jax.custom_batching.custom_vmap
+def _mm_unrolled(A, B):
+    k = A.shape[1]
+    if B.ndim == 1:
+        out = A[:, 0] * B[0]
+        for i in range(1, k):
+            out = out + A[:, i] * B[i]
+        return out
+    out = A[:, 0:1] * B[0:1, :]
+    for i in range(1, k):
+        out = out + A[:, i : i + 1] * B[i : i + 1, :]
+    return out
+
+
+@_mm_unrolled.def_vmap
+def _mm_unrolled_vmap(axis_size, in_batched, A, B):
+    # Batched (vmap over runs, particles, ...): the elementwise form would turn into strided
+    # slices of (batch, m, k) arrays that XLA:CPU neither vectorises nor fuses well; a batched
+    # matrix product is ~1.5x faster there (measured: vmap of the EKF over 1000 runs).
+    a_b, b_b = in_batched
+    if B.ndim - b_b == 1:  # matrix times vector
+        spec = ("bmk" if a_b else "mk") + "," + ("bk" if b_b else "k") + "->bm"
+    else:
+        spec = ("bmk" if a_b else "mk") + "," + ("bkn" if b_b else "kn") + "->bmn"
+    return jnp.einsum(spec, A, B, precision=jax.lax.Precision.HIGHEST), True
+
+
+@jax.custom_jvp
+def _mm_small(A, B):
+    return _mm_unrolled(A, B)
+
+
+@_mm_small.defjvp
+def _mm_small_jvp(primals, tangents):
+    A, B = primals
+    dA, dB = tangents
+    return _mm_small(A, B), _matmul(dA, B) + _matmul(A, dB)
+
+
+def small_matmul(A: jax.Array, B: jax.Array) -> jax.Array:
+    """``A @ B`` for a matrix ``A (m, k)`` and a matrix ``(k, n)`` or vector ``(k,)`` ``B``,
+    written elementwise when small (see the note above), so that it fuses, and compiles inside
+    :func:`one_kernel` (a ``dot`` does not)."""
+    k = A.shape[1]
+    n = B.shape[1] if B.ndim == 2 else 1
+    if k == 0 or k > _MM_K_MAX or A.shape[0] * k * n > _MM_MAX:
+        return _matmul(A, B)
+    return _mm_small(A, B)
 
 
 # ---------------------------------------------------------------------------------------

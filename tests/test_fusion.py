@@ -157,3 +157,17 @@ def test_model1_ekf_and_eks_scans_are_single_kernels_on_cpu():
     text = jax.jit(lambda y, u: jf.eks(model, y, u).smoothed_covs).lower(ys, us).compile()
     calls = [ln for ln in text.as_text().splitlines() if " call(" in ln and "small_call" in ln]
     assert len(calls) == 2  # forward EKF and backward RTS pass
+
+
+def test_model2_and_model3_ekf_scans_are_single_kernels_on_cpu():
+    """Models 2 (linear transition with its own Jacobian, small products) and 3 compile to one
+    kernel too; a matrix product (``@``, or ``jacfwd`` through one) in ``f``/``h`` would not."""
+    if jax.default_backend() != "cpu":
+        return
+    import jaxfusion as jf
+
+    rb = jf.robot.TwoLinkFlexible()
+    for model, nu in ((jf.models.linear_dynamics(rb, 5e-4), 2),
+                      (jf.models.acceleration_input(rb, 5e-4), 4)):  # fmt: skip
+        ys, us = jnp.zeros((20, model.ny)), jnp.zeros((20, nu))
+        assert _tagged(lambda y, u, m=model: jf.ekf(m, y, u).filtered_means, ys, us)

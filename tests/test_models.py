@@ -287,6 +287,17 @@ def test_model2_transition_is_exact_zoh_of_triple_integrator():
     np.testing.assert_allclose(G2, Gu_ref, rtol=1e-12, atol=1e-18)
 
 
+@pytest.mark.parametrize("bias", [False, True])
+def test_model2_transition_jacobian_equals_jacfwd(bias):
+    model = M.linear_dynamics(ROBOT, TS, bias=bias)
+    rng = np.random.default_rng(2)
+    x, u = jnp.asarray(rng.normal(size=model.nx)), jnp.asarray(rng.normal(size=2))
+    value, J = model.f.value_and_jacobian(x, u)
+    np.testing.assert_allclose(value, model.f(x, u), rtol=0, atol=0)
+    np.testing.assert_allclose(J, jax.jacfwd(model.f)(x, u), rtol=1e-15, atol=1e-18)
+    assert model.f.__self__.F.shape == (6, 6)
+
+
 def test_model2_motor_angle_is_arm_angle_plus_transmitting_deflection():
     qdda = np.array([2.5, -4.0])
     x = jnp.asarray(np.r_[QA, QDA, qdda])

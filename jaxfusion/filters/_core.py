@@ -10,9 +10,9 @@ yields the function value; or the function's own ``value_and_jacobian``, see
 :func:`value_and_jacobian`), one Cholesky factor of the innovation covariance, triangular solves
 instead of inverses, the Joseph form for the posterior covariance, one symmetrisation per
 covariance produced.  Speed: per step the cost on a CPU is the number of XLA kernels, not the
-arithmetic, so the small products and factorisations below are written to fuse (see the
-notes on ``_mm`` and ``_cholesky``); measured, this roughly halves the filter's own time per
-step at nx = 8 against plain ``@`` / LAPACK.
+arithmetic, so the small products (``jaxfusion._fusion.small_matmul``) and factorisations
+below are written to fuse (see the note on ``_cholesky``); measured, this roughly halves the
+filter's own time per step at nx = 8 against plain ``@`` / LAPACK.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
+from .._fusion import small_matmul as _mm
 from .._types import Array, Float
 
 __all__ = ["cho_solve", "measurement_update", "predict", "process_cov", "value_and_jacobian"]
@@ -57,70 +58,6 @@ def value_and_jacobian(
 
 def _symmetrise(P: Float[Array, "n n"]) -> Float[Array, "n n"]:
     return 0.5 * (P + P.T)
-
-
-# ---------------------------------------------------------------------------------------
-# Small matrix products.  On the state sizes of this toolkit (nx ~ 4..8) XLA:CPU runs every
-# ``dot`` as a separate library call whose fixed cost dwarfs the arithmetic, and batched
-# (under ``vmap``) tiny dots are slow as well.  Below these sizes we write ``A @ B`` as a sum of
-# ``k`` outer products, elementwise: XLA fuses it into one loop, fast alone and batched, and it
-# never rounds float32 through TF32 on GPUs.  Its tangent uses ordinary matmuls (``custom_jvp``)
-# so that reverse mode transposes dots, not a long chain of slices, and compiles quickly.
-# ---------------------------------------------------------------------------------------
-_MM_MAX = 512  # m * k * n up to which A @ B is written elementwise (nx <= 8; measured)
-_MM_K_MAX = 16  # ... and inner dimension k up to which
-
-
-def _matmul(A, B):
-    return jnp.matmul(A, B, precision=jax.lax.Precision.HIGHEST)
-
-
-@jax.custom_batching.custom_vmap
-def _mm_unrolled(A, B):
-    k = A.shape[1]
-    if B.ndim == 1:
-        out = A[:, 0] * B[0]
-        for i in range(1, k):
-            out = out + A[:, i] * B[i]
-        return out
-    out = A[:, 0:1] * B[0:1, :]
-    for i in range(1, k):
-        out = out + A[:, i : i + 1] * B[i : i + 1, :]
-    return out
-
-
-@_mm_unrolled.def_vmap
-def _mm_unrolled_vmap(axis_size, in_batched, A, B):
-    # Batched (vmap over runs, particles, ...): the elementwise form would turn into strided
-    # slices of (batch, m, k) arrays that XLA:CPU neither vectorises nor fuses well; a batched
-    # matrix product is ~1.5x faster there (measured: vmap of the EKF over 1000 runs).
-    a_b, b_b = in_batched
-    if B.ndim - b_b == 1:  # matrix times vector
-        spec = ("bmk" if a_b else "mk") + "," + ("bk" if b_b else "k") + "->bm"
-    else:
-        spec = ("bmk" if a_b else "mk") + "," + ("bkn" if b_b else "kn") + "->bmn"
-    return jnp.einsum(spec, A, B, precision=jax.lax.Precision.HIGHEST), True
-
-
-@jax.custom_jvp
-def _mm_small(A, B):
-    return _mm_unrolled(A, B)
-
-
-@_mm_small.defjvp
-def _mm_small_jvp(primals, tangents):
-    A, B = primals
-    dA, dB = tangents
-    return _mm_small(A, B), _matmul(dA, B) + _matmul(A, dB)
-
-
-def _mm(A: Float[Array, "m k"], B: Float[Array, "k ..."]) -> Array:
-    """``A @ B`` for a matrix ``A`` and a matrix or vector ``B`` (see the note above)."""
-    k = A.shape[1]
-    n = B.shape[1] if B.ndim == 2 else 1
-    if k == 0 or k > _MM_K_MAX or A.shape[0] * k * n > _MM_MAX:
-        return _matmul(A, B)
-    return _mm_small(A, B)
 
 
 # Cholesky factor and triangular solves: LAPACK, except for the tiny innovation covariances of

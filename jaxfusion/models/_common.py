@@ -8,6 +8,7 @@ process noise is appended after the model's own noise components, with an identi
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 
 from .._checks import check_positive
@@ -87,3 +88,24 @@ def velocity_noise_map(arm, motor):
 def diag_sq(*std, dtype=None):
     """``diag(std^2)``."""
     return jnp.diag(jnp.asarray(std, dtype=dtype) ** 2)
+
+
+class WithJacobian(eqx.Module):
+    """``model.f`` or ``model.h`` of an estimation model as a callable ``(x, u) -> value`` that
+    also offers the structure-aware ``value_and_jacobian(x, u)`` the filters look for
+    (:func:`jaxfusion.filters.value_and_jacobian`), from the model's ``<name>_and_jacobian``
+    method."""
+
+    model: eqx.Module
+    name: str = eqx.field(static=True)
+
+    def __call__(self, x, u):
+        return getattr(self.model, self.name)(x, u)
+
+    def value_and_jacobian(self, x, u):
+        return getattr(self.model, f"{self.name}_and_jacobian")(x, u)
+
+    @property
+    def __self__(self) -> eqx.Module:
+        """The model the function belongs to (as for a bound method)."""
+        return self.model

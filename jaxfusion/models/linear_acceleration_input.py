@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from .._checks import as_array, check_positive
+from .._fusion import small_matmul as mm
 from .._types import Array, Float
 from ..robot.accelerometer import arm_acceleration_from_accelerometer
 from ..robot.dynamics import static_state
@@ -70,12 +71,12 @@ class LinearAccelerationInputModel(eqx.Module):
         uc = u
         if self.bias:
             uc = u.at[0:2].add(-x[N_CORE + 2 : N_CORE + 4])
-        xn = self.F @ x[:N_CORE] + self.Gu @ uc
+        xn = mm(self.F, x[:N_CORE]) + mm(self.Gu, uc)  # small products fuse (one kernel)
         return C.with_bias_transition(xn, x, N_CORE, self.bias)
 
     def h(self, x, u):
         b_qm, _ = C.split_bias(x, N_CORE, self.bias)
-        return self.Cm @ x[:N_CORE] + b_qm
+        return mm(self.Cm, x[:N_CORE]) + b_qm
 
 
 def linear_acceleration_input(

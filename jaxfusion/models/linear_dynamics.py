@@ -22,6 +22,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from .._checks import as_array
+from .._fusion import small_matmul as mm
 from .._types import Array
 from ..robot.accelerometer import accelerometer
 from ..robot.dynamics import rigid_inverse_dynamics, spring_inverse
@@ -50,8 +51,17 @@ class LinearDynamicsModel(eqx.Module):
     bias: bool = eqx.field(static=True, default=False)
 
     def f(self, x, u):
-        xn = self.F @ x[:N_CORE] + self.Gu @ u
+        xn = mm(self.F, x[:N_CORE]) + mm(self.Gu, u)  # small products fuse (one kernel)
         return C.with_bias_transition(xn, x, N_CORE, self.bias)
+
+    def f_and_jacobian(self, x, u):
+        """``(f(x, u), df/dx)``: the transition is linear, its Jacobian ``F`` (bias states:
+        identity).  Spares the filters a forward-mode pass whose matrix products would keep
+        their scan from compiling to one kernel."""
+        F = self.F
+        if self.bias:
+            F = C.blockdiag(F, jnp.eye(C.N_BIAS, dtype=F.dtype))
+        return self.f(x, u), F
 
     def h(self, x, u):
         r = self.robot
@@ -93,7 +103,7 @@ def linear_dynamics(
     P0 = C.diag_sq(1e-3, 1e-3, 1e-2, 1e-2, 1e-1, 1e-1, dtype=dt)
     G, Q, m0, P0 = C.augment_noise(Gv, jnp.diag(jerk_std**2), m0, P0, bias)
     R = C.diag_sq(qm_std, qm_std, acc_std, acc_std, dtype=dt)
-    return NonlinearGaussianSSM(mod.f, mod.h, Q, R, m0, P0, G=_ConstantMap(G))
+    return NonlinearGaussianSSM(C.WithJacobian(mod, "f"), mod.h, Q, R, m0, P0, G=_ConstantMap(G))
 
 
 class _ConstantMap(eqx.Module):

@@ -172,25 +172,5 @@ def nonlinear(
     _, Q, m0, P0 = C.augment_noise(Gdummy, Q, m0, P0, bias)
     R = C.diag_sq(qm_std, qm_std, acc_std, acc_std, dtype=dt)
     return NonlinearGaussianSSM(
-        _WithJacobian(mod, "f"), _WithJacobian(mod, "h"), Q, R, m0, P0, G=mod.G
+        C.WithJacobian(mod, "f"), C.WithJacobian(mod, "h"), Q, R, m0, P0, G=mod.G
     )
-
-
-class _WithJacobian(eqx.Module):
-    """``model.f`` or ``model.h`` of model 1 as a callable ``(x, u) -> value`` that also offers
-    the structure-aware ``value_and_jacobian(x, u)`` the filters look for
-    (:func:`jaxfusion.filters._core.value_and_jacobian`)."""
-
-    model: NonlinearModel
-    name: str = eqx.field(static=True)
-
-    def __call__(self, x, u):
-        return getattr(self.model, self.name)(x, u)
-
-    def value_and_jacobian(self, x, u):
-        return getattr(self.model, f"{self.name}_and_jacobian")(x, u)
-
-    @property
-    def __self__(self) -> NonlinearModel:
-        """The model the function belongs to (as for a bound method)."""
-        return self.model
