@@ -171,3 +171,14 @@ def test_model2_and_model3_ekf_scans_are_single_kernels_on_cpu():
                       (jf.models.acceleration_input(rb, 5e-4), 4)):  # fmt: skip
         ys, us = jnp.zeros((20, model.ny)), jnp.zeros((20, nu))
         assert _tagged(lambda y, u, m=model: jf.ekf(m, y, u).filtered_means, ys, us)
+
+
+def test_linear_observer_scan_is_a_single_kernel_on_cpu():
+    if jax.default_backend() != "cpu":
+        return
+    import jaxfusion as jf
+
+    model = jf.models.linear_acceleration_input(jf.robot.TwoLinkFlexible(), 5e-4)
+    obs = jf.filters.linear_observer_from_model(model, 4, Ts=5e-4)
+    ys, us = jnp.zeros((20, model.ny)), jnp.zeros((20, 4))
+    assert _tagged(lambda y, u: jf.filters.linear_observer(obs, y, u), ys, us)

@@ -51,6 +51,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import as_array, is_concrete
+from .._fusion import one_kernel
+from .._fusion import small_matmul as mm
 from .._types import Array, Float
 
 __all__ = [
@@ -572,16 +574,18 @@ class ObserverState(NamedTuple):
 
 
 def _step(obs: LinearObserver, state: ObserverState, y, u):
-    """One observer step; returns ``(new_state, xhat_k)`` (``k|k`` or ``k|k-1`` by form)."""
+    """One observer step; returns ``(new_state, xhat_k)`` (``k|k`` or ``k|k-1`` by form).
+    The products are :func:`~jaxfusion._fusion.small_matmul` (elementwise when small), so
+    that the scan compiles to one kernel on CPU."""
     xp = state.mean
     observed = ~jnp.isnan(y)
-    innov = jnp.where(observed, jnp.where(observed, y, 0) - obs.C @ xp - obs.D @ u, 0)
+    innov = jnp.where(observed, jnp.where(observed, y, 0) - mm(obs.C, xp) - mm(obs.D, u), 0)
     if obs.form == "current":
-        xf = xp + obs.L @ innov
-        new = obs.F @ xf + obs.B @ u
+        xf = xp + mm(obs.L, innov)
+        new = mm(obs.F, xf) + mm(obs.B, u)
         out = xf
     else:
-        new = obs.F @ xp + obs.B @ u + obs.L @ innov
+        new = mm(obs.F, xp) + mm(obs.B, u) + mm(obs.L, innov)
         out = xp
     return ObserverState(new, state.step + 1), out
 
@@ -597,7 +601,8 @@ def _observer_jit(obs, ys, us):
     def step(state, inputs):
         return _step(obs, state, *inputs)
 
-    _, xs = jax.lax.scan(step, observer_init(obs), (ys, us))
+    scan = one_kernel(lambda init, xs: jax.lax.scan(step, init, xs))
+    _, xs = scan(observer_init(obs), (ys, us))
     return xs
 
 
@@ -731,7 +736,9 @@ class OnlineObserver:
         state_spec = jax.tree_util.tree_map(
             lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), self.initial_state
         )
-        self._compiled = jax.jit(step).lower(state_spec, spec(obs.ny), spec(obs.nu)).compile()
+        self._compiled = (
+            jax.jit(one_kernel(step)).lower(state_spec, spec(obs.ny), spec(obs.nu)).compile()
+        )
 
     def step(
         self,
