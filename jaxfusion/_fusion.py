@@ -49,48 +49,61 @@ from jaxlib.mlir import ir
 __all__ = ["materialise", "one_kernel", "sincos", "small_matmul"]
 
 
-def _through_conditional(x):
+def _through_conditional(x, key):
     """``x``, computed into a buffer: the result of a conditional.  The predicate is false only
-    for a NaN first element, and then the other branch returns ``x * 1``, the same values;
-    the two branches must differ in form, or XLA merges them and drops the conditional."""
+    for a NaN first element of ``key``, and then the other branch returns ``x * 1``, the same
+    values; the two branches must differ in form, or XLA merges them and drops the
+    conditional.  ``key`` should be cheap and already computed (an input of ``x``'s
+    computation): a predicate read from ``x`` itself made XLA compute ``x`` twice, once for
+    the predicate and once, in another layout, for the conditional (measured on ``sincos``)."""
     if x.size == 0 or not jnp.issubdtype(x.dtype, jnp.inexact):
         return x  # nothing to compute once (empty), or no float to route (ints, bools)
-    flat = x.reshape(-1)
-    return jax.lax.cond(flat[0] == flat[0], lambda v: v, lambda v: v * 1, x)
+    k = key.reshape(-1)
+    return jax.lax.cond(k[0] == k[0], lambda v: v, lambda v: v * 1, x)
 
 
-def _batched(x):
-    return jax.lax.platform_dependent(x, cpu=_through_conditional, default=lambda v: v)
+def _batched(x, key):
+    return jax.lax.platform_dependent(x, key, cpu=_through_conditional, default=lambda v, k: v)
 
 
 @jax.custom_batching.custom_vmap
-def _materialise_vmap(x):
+def _materialise_vmap(x, key):
     return x
 
 
 @_materialise_vmap.def_vmap
-def _materialise_vmap_rule(axis_size, in_batched, x):
-    (batched,) = in_batched
-    return (_batched(x) if batched else x), batched
+def _materialise_vmap_rule(axis_size, in_batched, x, key):
+    x_batched, key_batched = in_batched
+    if not x_batched:
+        return x, False
+    # An unbatched key may be a constant (XLA would fold the predicate): then use x.
+    usable = key_batched and key.size > 0 and jnp.issubdtype(key.dtype, jnp.inexact)
+    return _batched(x, key if usable else x), True
 
 
 @jax.custom_jvp
-def materialise(x: jax.Array) -> jax.Array:
+def _materialise(x, key):
+    return _materialise_vmap(x, key)
+
+
+@_materialise.defjvp
+def _materialise_jvp(primals, tangents):
+    (x, key), (dx, _) = primals, tangents
+    return _materialise(x, key), dx
+
+
+def materialise(x: jax.Array, key: jax.Array | None = None) -> jax.Array:
     """Identity that, under ``vmap`` on a CPU, makes XLA compute ``x`` once (module docstring).
 
     Args:
         x: an array; only a non-empty floating-point one is routed (others pass unchanged).
+        key: optional floating array the routing's predicate reads one element of (default
+            ``x``): pass an input of ``x``'s computation (see :func:`_through_conditional`).
 
     Returns:
         ``x``.  Its derivative is the identity (tangents are not materialised).
     """
-    return _materialise_vmap(x)
-
-
-@materialise.defjvp
-def _materialise_jvp(primals, tangents):
-    (x,), (dx,) = primals, tangents
-    return materialise(x), dx
+    return _materialise(x, x if key is None else key)
 
 
 @jax.custom_jvp
@@ -102,7 +115,7 @@ def sincos(a: jax.Array) -> tuple[jax.Array, jax.Array]:
     Args:
         a: angles, any shape.
     """
-    sc = materialise(jnp.stack([jnp.sin(a), jnp.cos(a)]))
+    sc = materialise(jnp.stack([jnp.sin(a), jnp.cos(a)]), key=a)
     return sc[0], sc[1]
 
 

@@ -32,6 +32,21 @@ def test_sincos_values_and_derivatives_equal_sin_cos():
         np.testing.assert_allclose(transform(ours)(a), transform(ref)(a), rtol=1e-13, atol=1e-13)
 
 
+def test_batched_sincos_evaluates_each_sine_and_cosine_once_on_cpu():
+    """Routing through the conditional keyed on the angles: XLA computes the sines and cosines
+    once (a predicate read from the result itself made it compute them twice)."""
+    if jax.default_backend() != "cpu":
+        return
+
+    def fn(a):
+        s, c = sincos(a)
+        return jnp.stack([s[0] * c[1], c[0] / (1 + s[1] ** 2)])
+
+    text = jax.jit(jax.vmap(fn)).lower(jnp.ones((1000, 2))).compile().as_text()
+    assert text.count(" conditional(") == 1
+    assert text.count(" sine(") == 1 and text.count(" cosine(") == 1
+
+
 def test_materialise_is_the_identity_with_identity_derivative():
     x = jnp.arange(12.0).reshape(3, 4) / 7
 
