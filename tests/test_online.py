@@ -140,6 +140,8 @@ def test_online_state_assignment_and_the_packed_update_agree_with_the_pure_step(
     if jax.default_backend() == "cpu":  # the packed step compiles to one kernel (_fusion)
         assert 'xla_cpu_small_call="true"' in filt._compiled_packed.as_text()
     filt.reset(state)  # reset to an explicit state, too
+    with pytest.raises(ValueError, match="state must hold"):
+        filt.state = state._replace(cov=state.cov[:1])
     _close(filt.update(ys[10], us[10]), fr.filtered_means[10])
     assert int(filt.state.step) == 11
 

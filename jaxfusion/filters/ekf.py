@@ -393,17 +393,19 @@ class OnlineEKF(OnlineArgs):
 
     @property
     def state(self) -> EKFState:
-        nx = self.model.nx
-        s = self._packed_state
-        cov = s[2 * nx : 2 * nx + nx * nx].reshape(nx, nx)
-        return EKFState(s[nx : 2 * nx], cov, s[-1], jnp.asarray(self._step_count, jnp.int32))
+        return _unpack(self._packed_state, self.model.nx, self._step_count)
 
     @state.setter
     def state(self, state: EKFState) -> None:
-        mean = jnp.asarray(state.mean, self.dtype)
+        nx = self.model.nx
+        mean, cov = jnp.asarray(state.mean, self.dtype), jnp.asarray(state.cov, self.dtype)
+        if mean.shape != (nx,) or cov.shape != (nx, nx):
+            raise ValueError(
+                f"state must hold a mean ({nx},) and a cov ({nx}, {nx}), got "
+                f"{tuple(mean.shape)} and {tuple(cov.shape)}"
+            )
         ll = jnp.asarray(state.log_likelihood, self.dtype)
-        cov = jnp.asarray(state.cov, self.dtype).reshape(-1)
-        self._packed_state = jnp.concatenate([mean, mean, cov, ll[None]])
+        self._packed_state = _pack(mean, EKFState(mean, cov, ll, None))
         self._step_count = int(state.step)
 
     def _compile(self, nu: int) -> None:
@@ -416,10 +418,8 @@ class OnlineEKF(OnlineArgs):
             return _ekf_online_step(model, state, y, u)
 
         def packed_step(s, yu):  # s as in the class docstring, yu = [y | u]
-            cov = s[2 * nx : 2 * nx + nx * nx].reshape(nx, nx)
-            state = EKFState(s[nx : 2 * nx], cov, s[-1], jnp.zeros((), jnp.int32))
-            new, m_f, _ = _ekf_online_step(model, state, yu[:ny], yu[ny:])
-            return jnp.concatenate([m_f, new.mean, new.cov.reshape(-1), new.log_likelihood[None]])
+            new, m_f, _ = _ekf_online_step(model, _unpack(s, nx, 0), yu[:ny], yu[ny:])
+            return _pack(m_f, new)
 
         self._compiled = aot_compile(one_kernel(step), self.initial_state, ny, nu, dtype)
         spec = jax.ShapeDtypeStruct
@@ -450,6 +450,17 @@ class OnlineEKF(OnlineArgs):
         self._packed_state = self._compiled_packed(self._packed_state, np.concatenate((y, u)))
         self._step_count += 1
         return np.asarray(self._packed_state)[: self.model.nx]
+
+
+def _pack(m_f, state: EKFState):
+    """``[m_f | state.mean | vec state.cov | state.log_likelihood]`` (the step is not kept)."""
+    return jnp.concatenate([m_f, state.mean, state.cov.reshape(-1), state.log_likelihood[None]])
+
+
+def _unpack(s, nx: int, step) -> EKFState:
+    """The :class:`EKFState` in a vector from :func:`_pack`, with the given ``step``."""
+    cov = s[2 * nx : 2 * nx + nx * nx].reshape(nx, nx)
+    return EKFState(s[nx : 2 * nx], cov, s[-1], jnp.asarray(step, jnp.int32))
 
 
 def _ekf_online_step(model, state, y, u):

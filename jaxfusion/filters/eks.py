@@ -75,12 +75,26 @@ def _rts_step(model, carry, inputs):
     return (m_s, P_s), (m_s, P_s, Jt)
 
 
-def _backward(model, last, xs):
-    """The backward scan from ``last = (m_{N-1|N-1}, P_{N-1|N-1})`` over ``xs`` (the inputs of
-    :func:`_rts_step` for ``k = 0 .. N-2``): ``(m^s (N, nx), P^s (N, nx, nx), J^T (N-1, nx,
-    nx))``."""
-    step = lambda carry, x: _rts_step(model, carry, x)
-    _, (ms, Ps, Jts) = jax.lax.scan(step, last, xs, reverse=True)
+def _backward(model, fr, Fs, us, q_scale):
+    """The backward scan for ``k = N-2 .. 0`` from ``(m_{N-1|N-1}, P_{N-1|N-1})``, reading the
+    forward results by index (no sliced copies of them): ``(m^s (N, nx), P^s (N, nx, nx),
+    J^T (N-1, nx, nx))``."""
+    N = fr.filtered_means.shape[0]
+    last = (fr.filtered_means[-1], fr.filtered_covs[-1])
+
+    def step(carry, k):
+        inputs = (
+            fr.filtered_means[k],
+            fr.filtered_covs[k],
+            fr.predicted_means[k + 1],
+            fr.predicted_covs[k + 1],
+            Fs[k],
+            None if us is None else us[k],
+            None if q_scale is None else q_scale[k],
+        )
+        return _rts_step(model, carry, inputs)
+
+    _, (ms, Ps, Jts) = jax.lax.scan(step, last, jnp.arange(N - 1), reverse=True)
     ms = jnp.concatenate([ms, last[0][None]], axis=0)
     Ps = jnp.concatenate([Ps, last[1][None]], axis=0)
     return ms, Ps, Jts
@@ -90,20 +104,10 @@ def _backward(model, last, xs):
 def _eks_jit(model, ys, us, q_scale, Rs) -> SmootherResult:
     model = model.astype(_dtype(model))
     fr, Fs = _forward(model, ys, us, q_scale, Rs, keep_F=True)
-    xs = (
-        fr.filtered_means[:-1],
-        fr.filtered_covs[:-1],
-        fr.predicted_means[1:],
-        fr.predicted_covs[1:],
-        Fs[:-1],
-        None if us is None else us[:-1],
-        None if q_scale is None else q_scale[:-1],
-    )
-    last = (fr.filtered_means[-1], fr.filtered_covs[-1])
     # One kernel on CPU, as the forward scan (_fusion.one_kernel).  The cross-covariances
     # P^s_{k+1} J_k^T are one batched product afterwards: a matrix product inside the kernel
     # costs more than the batched library call (measured ~1 µs/step on model 1).
-    ms, Ps, Jts = one_kernel(lambda last, xs: _backward(model, last, xs))(last, xs)
+    ms, Ps, Jts = one_kernel(lambda *a: _backward(model, *a))(fr, Fs, us, q_scale)
     cross = bl.mm(Ps[1:], Jts)
     return SmootherResult(ms, Ps, cross, fr.log_likelihood, fr)
 
