@@ -46,7 +46,7 @@ from jax._src.interpreters import partial_eval as pe  # dce_jaxpr: no public equ
 from jax.interpreters import batching, mlir
 from jaxlib.mlir import ir
 
-__all__ = ["materialise", "one_kernel", "sincos", "small_matmul"]
+__all__ = ["batch_specialised", "materialise", "one_kernel", "sincos", "small_matmul"]
 
 
 def _through_conditional(x, key):
@@ -190,6 +190,35 @@ def small_matmul(A: jax.Array, B: jax.Array) -> jax.Array:
     if k == 0 or k > _MM_K_MAX or A.shape[0] * k * n > _MM_MAX:
         return _matmul(A, B)
     return _mm_small(A, B)
+
+
+def batch_specialised(unbatched, batched):
+    """One function from two implementations of it: ``unbatched(*arrays)`` on a single
+    instance and ``jax.vmap(batched)`` under ``vmap`` (a ``custom_vmap`` rule); derivatives are
+    ``batched``'s (``jax.jvp``; ``custom_vmap`` alone has none).  Both must return the same
+    values (a tuple of arrays); they differ in how XLA:CPU runs them — e.g. many independent
+    scalar chains, fast in one kernel, against whole-row operations, fast when each row is a
+    batch of rows."""
+
+    @jax.custom_batching.custom_vmap
+    def by_instance(*xs):
+        return unbatched(*xs)
+
+    @by_instance.def_vmap
+    def _rule(axis_size, in_batched, *xs):
+        in_axes = tuple(0 if b else None for b in in_batched)
+        out = jax.vmap(batched, in_axes=in_axes, axis_size=axis_size)(*xs)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    @jax.custom_jvp
+    def fn(*xs):
+        return by_instance(*xs)
+
+    @fn.defjvp
+    def _jvp(primals, tangents):
+        return jax.jvp(batched, primals, tangents)
+
+    return fn
 
 
 # ---------------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
+from .._fusion import batch_specialised
 from .._fusion import small_matmul as _mm
 from .._types import Array, Float
 
@@ -111,6 +112,36 @@ def _backward_rows(L, inv_d, B: list) -> list:
             b = b - L[k][i] * rows[k]
         rows[i] = b * inv_d[i]
     return rows
+
+
+def _solve_by_columns(S, B, r):
+    """``(S^{-1} B, ||L^{-1} r||^2, log det S / 2)`` with the unrolled factor ``S = L L^T``,
+    substituting each column of ``B`` on its scalar entries: independent chains, the fast
+    form inside one kernel (measured on model 1: the smoother's backward step 3.7 -> 2.6 µs,
+    the EKF step ~15% faster, against :func:`_solve_by_rows`)."""
+    n = S.shape[0]
+    L, inv_d, log_d = _cholesky_entries(S)
+    cols = [
+        _backward_rows(L, inv_d, _forward_rows(L, inv_d, [B[i, c] for i in range(n)]))
+        for c in range(B.shape[1])
+    ]
+    X = jnp.stack([jnp.stack(col) for col in cols], axis=1)
+    z = _forward_rows(L, inv_d, [r[i] for i in range(n)])
+    return X, sum(zi * zi for zi in z), 0.5 * sum(log_d)
+
+
+def _solve_by_rows(S, B, r):
+    """:func:`_solve_by_columns` substituting whole rows of ``B``: one chain of row operations,
+    the fast form batched (rows of a batch are wide; measured under ``vmap`` of the EKF)."""
+    n = S.shape[0]
+    L, inv_d, log_d = _cholesky_entries(S)
+    X = jnp.stack(_backward_rows(L, inv_d, _forward_rows(L, inv_d, [B[i] for i in range(n)])))
+    z = _forward_rows(L, inv_d, [r[i] for i in range(n)])
+    return X, sum(zi * zi for zi in z), 0.5 * sum(log_d)
+
+
+# S^{-1} B for a small S (n <= 8): columns on one instance, rows under vmap (_fusion).
+_solve_unrolled = batch_specialised(_solve_by_columns, _solve_by_rows)
 
 
 def _cholesky(S: Float[Array, "n n"]) -> Float[Array, "n n"]:
@@ -254,12 +285,7 @@ def measurement_update(
         # round trip is a kernel).  The gain and the innovation are substituted separately:
         # concatenating the rows [HP_i | r_i] to share one substitution made four extra
         # kernels (measured: model 1's EKF step 4.9 -> 4.5 µs without them).
-        L, inv_d, log_d = _cholesky_entries(S)
-        W = _forward_rows(L, inv_d, [HP[i] for i in range(ny)])
-        Kt = jnp.stack(_backward_rows(L, inv_d, W))  # S^{-1} H P = K^T
-        z = _forward_rows(L, inv_d, [r[i] for i in range(ny)])  # L^{-1} r, entries
-        z_sq = sum(zi * zi for zi in z)
-        log_det_half = 0.5 * sum(log_d)
+        Kt, z_sq, log_det_half = _solve_unrolled(S, HP, r)  # S^{-1} H P = K^T
     else:
         L = _cholesky(S)
         # One forward solve for both the gain and the whitened innovation: L^{-1} [H P | r].

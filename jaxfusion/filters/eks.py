@@ -36,14 +36,7 @@ from .._fusion import one_kernel
 from .._types import Array, Float
 from ..ssm import NonlinearGaussianSSM, SmootherResult
 from . import _batched as bl
-from ._core import (
-    _backward_rows,
-    _cholesky_entries,
-    _forward_rows,
-    _mm,
-    _symmetrise,
-    process_cov,
-)
+from ._core import _mm, _solve_unrolled, _symmetrise, process_cov
 from .ekf import _dtype, _forward, _prepare
 
 __all__ = ["eks"]
@@ -53,15 +46,13 @@ def _rts_step(model, carry, inputs):
     """One RTS step (module docstring): ``carry`` is ``(m^s_{k+1}, P^s_{k+1})``, ``inputs``
     ``(m_{k|k}, P_{k|k}, m_{k+1|k}, P_{k+1|k}, F_k, u_k, q_k)``; returns the new carry and
     ``(m^s_k, P^s_k, J_k^T)``.  The Cholesky factor of ``P_{k+1|k}`` and the two
-    substitutions for ``J_k^T`` are unrolled (lists of scalars and rows, as in the EKF
+    substitutions for ``J_k^T`` are unrolled (``_core._solve_unrolled``, as in the EKF
     update)."""
     ms_next, Ps_next = carry
     m_f, P_f, m_pn, P_pn, F, *u_q = inputs
     nx = m_f.shape[0]
     FP = _mm(F, P_f)
-    L, inv_d, _ = _cholesky_entries(P_pn)
-    rows = _backward_rows(L, inv_d, _forward_rows(L, inv_d, [FP[i] for i in range(nx)]))
-    Jt = jnp.stack(rows)  # J_k^T = P_{k+1|k}^{-1} F_k P_{k|k}
+    Jt, _, _ = _solve_unrolled(P_pn, FP, m_pn)  # J_k^T = P_{k+1|k}^{-1} F_k P_{k|k}
     J = Jt.T
     if P_f.dtype == jnp.float64:
         P_s = _symmetrise(P_f + _mm(_mm(J, Ps_next - P_pn), Jt))
