@@ -491,6 +491,23 @@ def test_float32_update_of_an_ill_conditioned_prior_keeps_the_small_posterior_ac
     assert worst_eig > 0, worst_eig
 
 
+def test_unrolled_solves_by_columns_and_by_rows_equal_a_dense_solve():
+    from jaxfusion.filters._core import _solve_by_columns, _solve_by_rows, _solve_unrolled
+
+    rng = np.random.default_rng(4)
+    for n, k in ((1, 3), (4, 8), (8, 8)):
+        S, B, r = _spd(rng, n), rng.standard_normal((n, k)), rng.standard_normal(n)
+        L = np.linalg.cholesky(S)
+        ref = (np.linalg.solve(S, B), np.sum(np.linalg.solve(L, r) ** 2),
+               np.sum(np.log(np.diag(L))))  # fmt: skip
+        for solve in (_solve_by_columns, _solve_by_rows, jax.jit(_solve_unrolled)):
+            got = solve(jnp.asarray(S), jnp.asarray(B), jnp.asarray(r))
+            for g, want in zip(got, ref, strict=True):
+                _close(g, want)
+        batched = jax.vmap(_solve_unrolled, (None, 0, None))(S, jnp.stack([B, 2 * B]), r)
+        _close(batched[0][1], 2 * ref[0])
+
+
 def test_structure_aware_value_and_jacobian_is_used():
     model, ys, us = pendulum_problem(seed=4)
     calls = {"n": 0}

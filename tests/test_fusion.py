@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfusion._fusion import materialise, one_kernel, sincos
+from jaxfusion._fusion import batch_specialised, materialise, one_kernel, sincos
 
 
 def test_sincos_values_and_derivatives_equal_sin_cos():
@@ -197,3 +197,16 @@ def test_linear_observer_scan_is_a_single_kernel_on_cpu():
     obs = jf.filters.linear_observer_from_model(model, 4, Ts=5e-4)
     ys, us = jnp.zeros((20, model.ny)), jnp.zeros((20, 4))
     assert _tagged(lambda y, u: jf.filters.linear_observer(obs, y, u), ys, us)
+
+
+def test_batch_specialised_runs_each_implementation_where_it_should():
+    # Two deliberately different implementations reveal which one ran.
+    fn = batch_specialised(lambda x, a: (x * a + 1.0,), lambda x, a: (x * a + 2.0,))
+    x, a = jnp.arange(3.0), jnp.asarray(2.0)
+    np.testing.assert_allclose(fn(x, a)[0], x * 2 + 1)
+    np.testing.assert_allclose(jax.jit(fn)(x, a)[0], x * 2 + 1)
+    np.testing.assert_allclose(jax.vmap(fn, (0, None))(jnp.stack([x, x]), a)[0][1], x * 2 + 2)
+    np.testing.assert_allclose(jax.vmap(fn, (None, 0))(x, jnp.ones(2))[0][0], x + 2)
+    # derivatives are the batched implementation's (equal here: the offsets are constants)
+    np.testing.assert_allclose(jax.grad(lambda a: fn(x, a)[0].sum())(a), x.sum())
+    np.testing.assert_allclose(jax.jacfwd(lambda x: fn(x, a)[0])(x), 2 * np.eye(3))
