@@ -22,8 +22,9 @@ Rows, each timed after compilation (``block_until_ready``, median of ``REPEATS``
 Every worker process (both peers) is pinned to one core with single-threaded XLA and BLAS
 (``_util.one_core``: XLA:CPU's concurrent execution of a loop body's tiny kernels costs more
 than it gains); ``--all-cores`` leaves them unpinned and writes ``filters_all_cores.*``.
-The machine is shared (see the load average): the CPU-time medians are the better figures,
-and the ratios are of CPU times measured in the same run.
+The machine is shared (see the load average): the minimum CPU times are the headline
+figures, and every worker runs ``ROUNDS`` times, the workers in turn, each row keeping its
+best round (``_best_of``), so that both peers see the same phases of the machine's load.
 
     python benchmarks/filters.py        # writes benchmarks/results/filters.{json,md}
 """
@@ -44,6 +45,7 @@ REF_PY = os.path.join(ROOT, ".venv-ref", "bin", "python")
 TS = 5e-4
 N = 20_000
 REPEATS = 7
+ROUNDS = 3  # alternating rounds of all workers (see _best_of)
 VMAP_RUNS, VMAP_N = 1000, 200
 ONLINE_CALLS, ONLINE_BLOCKS = 200, 25
 TARGETS = {"speedup": 3.0, "online_us": 30.0, "vmap_us": 1.0}
@@ -278,6 +280,22 @@ def _run(python: str, *args: str) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
+def _best_of(results: list[dict]) -> dict:
+    """Merge one worker's results over the alternating rounds: each timed row (a dict with
+    ``us_per_step_cpu_min`` or ``us_per_call_cpu_min``, at the top or under ``rows``) is the
+    round where its minimum CPU time was least; everything else is the first round's.  Every
+    worker runs once per round, in turn, so peers see the same phases of a shared machine."""
+    key = lambda r: r.get("us_per_step_cpu_min", r.get("us_per_call_cpu_min"))  # noqa: E731
+    out = dict(results[0])
+    if "rows" in out:
+        out["rows"] = {
+            name: min((res["rows"][name] for res in results), key=key) for name in out["rows"]
+        }
+    elif key(out) is not None:
+        out = min(results, key=key)
+    return out
+
+
 def main() -> None:
     sys.path.insert(0, HERE)
     import numpy as np
@@ -290,13 +308,17 @@ def main() -> None:
         make_data(data)
         x_true = np.load(data)["x"]
         print("data ready", flush=True)
-        jx = _run(sys.executable, "--worker", "jaxfusion", "--data", data)
-        print("jaxfusion done", flush=True)
-        dx = _run(REF_PY, "--worker", "dynamax", "--data", data)
-        print("dynamax done", flush=True)
-        on_async = _run(sys.executable, "--worker", "online", "--data", data)
-        on_sync = _run(sys.executable, "--worker", "online", "--sync", "--data", data)
-        print("online done", flush=True)
+        runs = {"jx": [], "dx": [], "on_async": [], "on_sync": []}
+        for r in range(ROUNDS):
+            runs["jx"].append(_run(sys.executable, "--worker", "jaxfusion", "--data", data))
+            runs["dx"].append(_run(REF_PY, "--worker", "dynamax", "--data", data))
+            runs["on_async"].append(_run(sys.executable, "--worker", "online", "--data", data))
+            runs["on_sync"].append(
+                _run(sys.executable, "--worker", "online", "--sync", "--data", data)
+            )
+            print(f"round {r + 1}/{ROUNDS} done", flush=True)
+        jx, dx = _best_of(runs["jx"]), _best_of(runs["dx"])
+        on_async, on_sync = _best_of(runs["on_async"]), _best_of(runs["on_sync"])
 
     a, b = np.asarray(jx.pop("plain_filtered_means")), np.asarray(dx.pop("filtered_means"))
     agree = float(np.abs(a - b)[100:].max())  # after the first, ill-conditioned updates
@@ -363,16 +385,19 @@ SIM1 record, N = {N} samples at Ts = {TS * 1e3:g} ms, float64, one CPU device.  
 median of {REPEATS} runs after compilation (*best*: the fastest); *CPU*: CPU time of the
 process (all threads) per run, median and minimum of {REPEATS} runs.  The machine is shared
 (2 cores, other work running: see the load average), so the *minimum CPU time* is the
-headline figure; the ratios and targets use it.  dynamax runs in
-`.venv-ref` (jax {dx["jax"]}) in a subprocess; both it and *plain f/h* get the same plain-JAX
-`f`/`h` (`benchmarks/_model1_plain.py`) with `jax.jacfwd` Jacobians and the constant
-`Qx = G(m0) Q G(m0)^T`; *model 1* is `jaxfusion.models.nonlinear` (structure-aware Jacobians,
-state-dependent `G(x)`).  dynamax's input convention is shifted by one sample to filter the
-same model.  Filtered means, jaxfusion vs dynamax: max difference {agree:.1e} from sample 100
-on ({agree_all:.1e} over the first, ill-conditioned updates — P0 is large against the 2e-6 rad
-encoder noise, and dynamax's `P - K S K^T` update loses more there than the Joseph form); RMS
-velocity error against the true states {checks["rms_velocity_error_vs_truth_jaxfusion_plain"]:.2e}
-(jaxfusion) vs {checks["rms_velocity_error_vs_truth_dynamax"]:.2e} (dynamax).
+headline figure; the ratios and targets use it.  Each worker (jaxfusion, dynamax, online)
+ran {ROUNDS} times, in turn, and each row is its best round: the load on this machine comes
+in phases of minutes, which a single run per peer turned into ratio swings of ~1.5x.
+dynamax runs in `.venv-ref` (jax {dx["jax"]}) in a subprocess; both it and *plain f/h* get the
+same plain-JAX `f`/`h` (`benchmarks/_model1_plain.py`) with `jax.jacfwd` Jacobians and the
+constant `Qx = G(m0) Q G(m0)^T`; *model 1* is `jaxfusion.models.nonlinear` (structure-aware
+Jacobians, state-dependent `G(x)`).  dynamax's input convention is shifted by one sample to
+filter the same model.  Filtered means, jaxfusion vs dynamax: max difference {agree:.1e} from
+sample 100 on ({agree_all:.1e} over the first, ill-conditioned updates — P0 is large against the
+2e-6 rad encoder noise, and dynamax's `P - K S K^T` update loses more there than the Joseph
+form); RMS velocity error against the true states
+{checks["rms_velocity_error_vs_truth_jaxfusion_plain"]:.2e} (jaxfusion) vs
+{checks["rms_velocity_error_vs_truth_dynamax"]:.2e} (dynamax).
 
 Checks: plain f/h vs model 1 (max relative difference) f {checks["plain_vs_model1_f"]:.1e},
 h {checks["plain_vs_model1_h"]:.1e}, F {checks["plain_vs_model1_F"]:.1e},
