@@ -1,6 +1,6 @@
 r"""Control over how XLA:CPU compiles the filters: :func:`materialise`, :func:`sincos`,
-:func:`small_matmul` and :func:`one_kernel` (used by the filters and by the models' functions,
-hence here, below both).
+:func:`small_matmul`, :func:`batch_specialised` and :func:`one_kernel` (used by the filters
+and by the models' functions, hence here, below both).
 
 Why this exists.  XLA:CPU fuses elementwise producers into their consumers and emits a fusion
 as one loop over the elements of its *output*; every output element evaluates the expressions
