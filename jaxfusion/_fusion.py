@@ -311,39 +311,24 @@ mlir.register_lowering(_tag_p, _tag_lowering, cacheable=False)
 
 
 def _kernel_call(flat_fn, inputs):
-    """``flat_fn(*inputs)`` (flat lists in and out) as a tagged call on CPU; batched (the
-    ``custom_vmap`` rule) and differentiated (the ``custom_jvp`` rule) it is the plain
-    ``jax.jit(flat_fn)``."""
+    """``flat_fn(*inputs)`` (flat lists in and out) as a tagged call on CPU; batched and
+    differentiated it is the plain ``jax.jit(flat_fn)`` (:func:`batch_specialised`)."""
+    plain = jax.jit(flat_fn)
 
     def cpu(*xs):
         # The barrier keeps XLA from propagating constant arguments into the callee, which
         # would leave parameters without uses: the legacy emitter aborts on those.
-        out = jax.jit(flat_fn)(*jax.lax.optimization_barrier(xs))
+        out = plain(*jax.lax.optimization_barrier(xs))
         return _tag_p.bind(*out) if out else out
 
-    @jax.custom_batching.custom_vmap
-    def batchable(*xs):
-        return jax.lax.platform_dependent(*xs, cpu=cpu, default=jax.jit(flat_fn))
+    def unbatched(*xs):
+        return jax.lax.platform_dependent(*xs, cpu=cpu, default=plain)
 
-    @batchable.def_vmap
-    def _rule(axis_size, in_batched, *xs):
-        # Batched, the operations are as wide as the batch and their dispatch no longer
-        # dominates; the legacy emitter vectorises them worse than the fusion emitters
-        # (measured: vmap of the EKF over 1000 runs, 2.4-3.0 µs per run-step as one kernel
-        # vs 2.2-2.4 without).  So no kernel under vmap: the ordinary batched program.
-        in_axes = tuple(0 if b else None for b in in_batched)
-        out = jax.vmap(jax.jit(flat_fn), in_axes=in_axes)(*xs)
-        return out, [True] * len(out)
-
-    @jax.custom_jvp
-    def kernel(*xs):
-        return batchable(*xs)
-
-    @kernel.defjvp
-    def _jvp(primals, tangents):
-        return jax.jvp(jax.jit(flat_fn), primals, tangents)
-
-    return kernel(*inputs)
+    # Batched, the operations are as wide as the batch and their dispatch no longer
+    # dominates; the legacy emitter vectorises them worse than the fusion emitters
+    # (measured: vmap of the EKF over 1000 runs, 2.4-3.0 µs per run-step as one kernel
+    # vs 2.2-2.4 without).  So no kernel under vmap: the ordinary batched program.
+    return batch_specialised(unbatched, plain)(*inputs)
 
 
 def one_kernel(fn):
