@@ -114,6 +114,12 @@ def _backward_rows(L, inv_d, B: list) -> list:
     return rows
 
 
+def _whitened_terms(L, inv_d, log_d, r):
+    """``(||L^{-1} r||^2, log det S / 2)`` from :func:`_cholesky_entries` of ``S``."""
+    z = _forward_rows(L, inv_d, [r[i] for i in range(len(log_d))])
+    return sum(zi * zi for zi in z), 0.5 * sum(log_d)
+
+
 def _solve_by_columns(S, B, r):
     """``(S^{-1} B, ||L^{-1} r||^2, log det S / 2)`` with the unrolled factor ``S = L L^T``,
     substituting each column of ``B`` on its scalar entries: independent chains, the fast
@@ -126,8 +132,7 @@ def _solve_by_columns(S, B, r):
         for c in range(B.shape[1])
     ]
     X = jnp.stack([jnp.stack(col) for col in cols], axis=1)
-    z = _forward_rows(L, inv_d, [r[i] for i in range(n)])
-    return X, sum(zi * zi for zi in z), 0.5 * sum(log_d)
+    return (X, *_whitened_terms(L, inv_d, log_d, r))
 
 
 def _solve_by_rows(S, B, r):
@@ -136,8 +141,7 @@ def _solve_by_rows(S, B, r):
     n = S.shape[0]
     L, inv_d, log_d = _cholesky_entries(S)
     X = jnp.stack(_backward_rows(L, inv_d, _forward_rows(L, inv_d, [B[i] for i in range(n)])))
-    z = _forward_rows(L, inv_d, [r[i] for i in range(n)])
-    return X, sum(zi * zi for zi in z), 0.5 * sum(log_d)
+    return (X, *_whitened_terms(L, inv_d, log_d, r))
 
 
 # S^{-1} B for a small S (n <= 8): columns on one instance, rows under vmap (_fusion).

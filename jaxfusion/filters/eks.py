@@ -52,7 +52,9 @@ def _rts_step(model, carry, inputs):
     m_f, P_f, m_pn, P_pn, F, *u_q = inputs
     nx = m_f.shape[0]
     FP = _mm(F, P_f)
-    Jt, _, _ = _solve_unrolled(P_pn, FP, m_pn)  # J_k^T = P_{k+1|k}^{-1} F_k P_{k|k}
+    # J_k^T = P_{k+1|k}^{-1} F_k P_{k|k}; the whitened-vector terms are not needed (any r;
+    # XLA drops them).
+    Jt, _, _ = _solve_unrolled(P_pn, FP, m_pn)
     J = Jt.T
     if P_f.dtype == jnp.float64:
         P_s = _symmetrise(P_f + _mm(_mm(J, Ps_next - P_pn), Jt))
