@@ -253,6 +253,88 @@ def test_resampling_unbiased(name, n):
         np.testing.assert_allclose(sd**2, n * w * (1 - w), rtol=0.1, atol=1e-9)
 
 
+@pytest.mark.parametrize("name", ["systematic", "stratified"])
+def test_resampling_by_counts_equals_the_search(name):
+    # The offspring-count form (a scatter-add and a prefix sum) must draw exactly the indices
+    # the binary search over the cumulative weights draws, for any weights and sizes,
+    # including zero weights (at the ends too) and all the weight on one particle.
+    rng = np.random.default_rng(5)
+    cases = []
+    for N, n in [(1, 1), (1, 7), (7, 1), (7, 7), (8, 5), (300, 300), (1000, 1000), (1000, 37)]:
+        for _ in range(3):
+            w = rng.dirichlet(np.full(N, 0.3))
+            w[rng.random(N) < 0.3] = 0.0
+            cases.append((w, n))
+        cases.append((np.eye(N)[0], n))
+        cases.append((np.eye(N)[-1], n))
+        if N > 2:
+            w = np.zeros(N)
+            w[[0, -1]] = 0.5
+            cases.append((w, n))
+    keys = jax.random.split(jax.random.key(11), 4)
+    for w, n in cases:
+        if w.sum() == 0:
+            continue
+        W = jnp.asarray(w / w.sum())
+        for k in keys:
+            a = rs.ancestors_normalised(name, k, W, n, by_counts=True)
+            b = rs.ancestors_normalised(name, k, W, n)
+            assert a.dtype == jnp.int32 and a.shape == (n,)
+            np.testing.assert_array_equal(a, b, err_msg=f"N={len(w)}, n={n}")
+            assert np.all(w[np.asarray(a)] > 0)  # never a particle of zero weight
+
+
+@pytest.mark.parametrize("name", ["systematic", "stratified"])
+def test_resampling_by_counts_float32_unbiased(name):
+    # In float32 a point within an ulp of a cumulative weight may round the other way than in
+    # the search (measured: ~1 index in 10^4 differs); the draws must stay unbiased.
+    M, n = 20000, 8
+    w = np.array([0.3, 0.02, 0.0, 0.15, 0.25, 0.08, 0.2, 0.0])
+    W = jnp.asarray(w, jnp.float32)
+    keys = jax.random.split(jax.random.key(2), M)
+    idx = jax.vmap(lambda k: rs.ancestors_normalised(name, k, W, n, by_counts=True))(keys)
+    counts = np.asarray(jax.vmap(lambda i: jnp.bincount(i, length=len(w)))(idx))
+    assert np.all(counts[:, w == 0] == 0)
+    mean, sd = counts.mean(0), counts.std(0)
+    np.testing.assert_array_less(np.abs(mean - n * w), 5 * sd / np.sqrt(M) + 1e-6)
+    assert np.all(np.abs(counts - n * w) < (1 if name == "systematic" else 2) + 1e-5)
+    search = jax.vmap(lambda k: rs.ancestors_normalised(name, k, W, n))(keys)
+    assert np.mean(np.asarray(search) != np.asarray(idx)) < 1e-3
+
+
+def test_resampling_by_counts_is_chosen_where_the_scan_is_not_one_kernel(monkeypatch):
+    # The scan compiles as one kernel up to _ONE_KERNEL_MAX_PARTICLES, where a scatter would
+    # prevent that: the count form only above; pf_step follows the scan at each size.
+    import importlib
+
+    P = importlib.import_module("jaxfusion.filters.particle")
+    seen = []
+
+    def spy(name, key, W, n, *, by_counts=False):
+        seen.append((n, by_counts))
+        return rs.ancestors_normalised(name, key, W, n, by_counts=by_counts)
+
+    monkeypatch.setattr(P, "ancestors_normalised", spy)
+    big = P._ONE_KERNEL_MAX_PARTICLES + 1
+    for n in (P._ONE_KERNEL_MAX_PARTICLES, big):
+        particle_filter(MODEL, YS[:3], None, jax.random.key(0), n, proposal="bootstrap")
+        pf_step(MODEL, pf_init(MODEL, jax.random.key(0), n), YS[0], proposal="bootstrap")
+    assert sorted(set(seen)) == [(P._ONE_KERNEL_MAX_PARTICLES, False), (big, True)]
+
+
+def test_online_steps_equal_scan_above_the_one_kernel_size():
+    n = 300  # the scan's ordinary program and the count-form resampling
+    r = particle_filter(MODEL, YS, None, jax.random.key(4), n, proposal="bootstrap")
+    st = pf_init(MODEL, jax.random.key(4), n)
+    means = []
+    for y in YS:
+        st, m, _ = pf_step(MODEL, st, y, proposal="bootstrap")
+        means.append(m)
+    assert np.asarray(r.resampled).any()
+    np.testing.assert_allclose(np.array(means), r.means, atol=1e-12)
+    np.testing.assert_allclose(st.log_likelihood, r.log_likelihood, atol=1e-10)
+
+
 @pytest.mark.parametrize("name", ["systematic", "stratified", "multinomial"])
 def test_resampling_degenerate_weights(name):
     key = jax.random.key(1)

@@ -628,6 +628,7 @@ def _step(
     resampling: str,
     ess_threshold: float,
     linearise_at: str = "particles",
+    resample_by_counts: bool = False,
 ):
     """One particle-filter step for sample ``k = state.step`` (see the module docstring).
 
@@ -639,6 +640,10 @@ def _step(
         u: input ``(nu,)`` (``nu`` may be 0).
         proposal, resampling, ess_threshold, linearise_at: static options (validated by the
             caller).
+        resample_by_counts: find systematic / stratified ancestors from offspring counts (a
+            scatter; :func:`~jaxfusion.filters.resampling.ancestors_normalised`) rather than
+            by a search: the same indices, faster in XLA's ordinary program; ``False`` where
+            the step is compiled as one kernel (a scatter would prevent that).
 
     Returns:
         ``(new_state, (mean (nx,), cov (nx, nx), ess (), resampled ()))``.
@@ -695,7 +700,7 @@ def _step(
     else:
         idx = jax.lax.cond(
             do_res,
-            lambda W: ancestors_normalised(resampling, k_res, W, n),
+            lambda W: ancestors_normalised(resampling, k_res, W, n, by_counts=resample_by_counts),
             lambda W: jnp.arange(n, dtype=jnp.int32),
             W,
         )
@@ -751,17 +756,29 @@ def _pf_jit(model, ys, us, key, num_particles, proposal, resampling, ess_thresho
     u0 = jnp.zeros((0,), dtype) if us is None else us[0]
     _check_output_shapes(model, model.m0, u0)
     factors = _factors(model)
+    kernel = num_particles <= _ONE_KERNEL_MAX_PARTICLES  # the scan as one kernel (below)
 
     def step(state, inputs):
         y, u = inputs
         if u is None:
             u = jnp.zeros((0,), dtype)
-        return _step(model, factors, state, y, u, proposal, resampling, ess_threshold, linearise_at)
+        return _step(
+            model,
+            factors,
+            state,
+            y,
+            u,
+            proposal,
+            resampling,
+            ess_threshold,
+            linearise_at,
+            resample_by_counts=not kernel,
+        )
 
     def run(state, ys, us):
         return jax.lax.scan(step, state, (ys, us), length=N)
 
-    if num_particles <= _ONE_KERNEL_MAX_PARTICLES:
+    if kernel:
         run = one_kernel(run)  # on CPU, where XLA can compile it so (jaxfusion._fusion)
     final, (means, covs, ess, res) = run(_init(model, key, num_particles), ys, us)
     return ParticleFilterResult(means, covs, ess, final.log_likelihood, res)
@@ -912,6 +929,8 @@ def _pf_step_jit(model, state, y, u, proposal, resampling, ess_threshold, linear
         resampling,
         ess_threshold,
         linearise_at,
+        # as the scan at this size (_pf_jit), so that stepping reproduces it
+        resample_by_counts=state.particles.shape[0] > _ONE_KERNEL_MAX_PARTICLES,
     )
     return new, mean, cov
 

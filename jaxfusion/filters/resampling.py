@@ -9,7 +9,9 @@ chosen, in expectation, :math:`n W_i` times (all three are unbiased):
 * ``systematic``: one uniform for all, :math:`U_j = (j + V)/n`, :math:`V \sim U[0,1)`;
 
 where :math:`F^{-1}(u) = \min\{i : \sum_{l \le i} W_l > u\}` is found with ``searchsorted`` on the
-cumulative weights, :math:`O(n \log N)`.  Particles of zero weight are never chosen.  Stratified
+cumulative weights, :math:`O(n \log N)` (for the two sorted schemes, optionally from each
+particle's count of points instead, :math:`O(N + n)`: :func:`ancestors_normalised`).
+Particles of zero weight are never chosen.  Stratified
 and systematic resampling have lower variance than multinomial (systematic the lowest in
 practice, so particle filters default to it).
 
@@ -76,13 +78,7 @@ def _inverse_cdf(log_weights: Float[Array, " N"], u: Float[Array, " n"]) -> Arra
 
 def _inverse_cdf_normalised(W: Float[Array, " N"], u: Float[Array, " n"]) -> Array:
     """:func:`_inverse_cdf` for weights ``W`` that already sum to one."""
-    # A parallel prefix sum (pairwise, so also the more accurate), not ``jnp.cumsum``: that
-    # lowers to a reduce-window, and the ``.at[-1].set`` below to a scatter, neither of which
-    # compiles inside the particle filter's one-kernel scan (``jaxfusion._fusion.one_kernel``).
-    cdf = jax.lax.associative_scan(jnp.add, W)
-    # Guard against rounding: the last entry is exactly 1, so every u < 1 finds an index.
-    cdf = jnp.where(jnp.arange(W.shape[0]) == W.shape[0] - 1, jnp.ones_like(cdf), cdf)
-    idx = jnp.searchsorted(cdf, u, side="right")
+    idx = jnp.searchsorted(_cdf(W), u, side="right")
     return jnp.minimum(idx, W.shape[0] - 1).astype(jnp.int32)
 
 
@@ -97,13 +93,66 @@ def _uniforms(name: str, key: PRNGKeyArray, n: int, dtype) -> Float[Array, " n"]
     return jax.random.uniform(key, (n,), dtype=dtype)
 
 
-def ancestors_normalised(name: str, key: PRNGKeyArray, W: Float[Array, " N"], n: int) -> Array:
+def _cdf(W: Float[Array, " N"]) -> Float[Array, " N"]:
+    """Cumulative weights, the last entry exactly 1 (for ``W`` summing to one)."""
+    # A parallel prefix sum (pairwise, so also the more accurate), not ``jnp.cumsum``: that
+    # lowers to a reduce-window, and the ``.at[-1].set`` below to a scatter, neither of which
+    # compiles inside the particle filter's one-kernel scan (``jaxfusion._fusion.one_kernel``).
+    cdf = jax.lax.associative_scan(jnp.add, W)
+    # Guard against rounding: the last entry is exactly 1, so every u < 1 finds an index.
+    return jnp.where(jnp.arange(W.shape[0]) == W.shape[0] - 1, jnp.ones_like(cdf), cdf)
+
+
+def _ancestors_by_counts(name: str, key: PRNGKeyArray, W: Float[Array, " N"], n: int) -> Array:
+    r"""Systematic or stratified ancestors from the number of points below each cumulative
+    weight, without a search.
+
+    With the sorted points :math:`U_j = (j + V_j)/n` and cumulative weights :math:`c_i`, the
+    count :math:`m_i = \#\{j : U_j < c_i\}` has a closed form: systematic (one
+    :math:`V`) :math:`m_i = \lceil n c_i - V \rceil` clipped to :math:`[0, n]`; stratified,
+    with :math:`f_i = \lfloor n c_i \rfloor`, :math:`m_i = f_i + [V_{f_i} < n c_i - f_i]`
+    (:math:`n` where :math:`f_i = n`).  The ancestor of point :math:`j` is
+    :math:`a_j = \#\{i : m_i \le j\}` (:math:`U_j` lies in :math:`[c_{a_j - 1}, c_{a_j})`),
+    a histogram of the :math:`m_i` (a scatter-add) and its prefix sum: :math:`O(N + n)`.
+    The same draws as the search (:func:`_inverse_cdf_normalised` on :func:`_uniforms`), up to
+    the rounding of a point within an ulp of a cumulative weight.
+    """
+    N = W.shape[0]
+    dtype = W.dtype
+    c = _cdf(W)
+    if name == "systematic":
+        v = jax.random.uniform(key, (), dtype=dtype)
+        m = jnp.clip(jnp.ceil(n * c - v), 0, n).astype(jnp.int32)
+    else:
+        v = jax.random.uniform(key, (n,), dtype=dtype)
+        f = jnp.floor(n * c)
+        fi = jnp.clip(f, 0, n - 1).astype(jnp.int32)
+        m = jnp.where(f >= n, n, (f + (v[fi] < n * c - f)).astype(jnp.int32))
+    m = jnp.where(jnp.arange(N) == N - 1, n, m)  # c_{N-1} = 1 lies above every point
+    hist = jnp.zeros((n + 1,), jnp.int32).at[m].add(1)
+    return jnp.cumsum(hist)[:n].astype(jnp.int32)
+
+
+def ancestors_normalised(
+    name: str, key: PRNGKeyArray, W: Float[Array, " N"], n: int, *, by_counts: bool = False
+) -> Array:
     """Ancestor indices of scheme ``name`` for normalised weights ``W`` (``sum W = 1``).
 
     The same draws as ``SCHEMES[name](key, log(W), n)`` without normalising again (the particle
     filter has ``W`` at hand); no underflow guard, ``W`` must be valid.
+
+    ``by_counts``: for ``systematic`` and ``stratified``, find the ancestors from each
+    particle's count of points (:func:`_ancestors_by_counts`: a scatter-add and a prefix sum)
+    instead of a binary search over the cumulative weights — the same indices, faster in
+    XLA's ordinary program (measured, bootstrap filter on model 2, 400 samples, one core:
+    1000 particles 100.4 -> 92.6 µs per step, 300: 36.5 -> 34.5), but a scatter keeps a program
+    from compiling as one kernel (``jaxfusion._fusion.one_kernel``).  ``multinomial`` always
+    searches (its points are not sorted).
     """
-    return _inverse_cdf_normalised(W, _uniforms(name, key, _check_n(n), W.dtype))
+    n = _check_n(n)
+    if by_counts and name in ("systematic", "stratified"):
+        return _ancestors_by_counts(name, key, W, n)
+    return _inverse_cdf_normalised(W, _uniforms(name, key, n, W.dtype))
 
 
 def _check_n(n) -> int:
