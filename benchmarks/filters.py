@@ -16,6 +16,8 @@ Rows, each timed after compilation (``block_until_ready``, median of ``REPEATS``
 - *online*: ``ekf_online(model).update(y, u)`` called from Python, NumPy in and out, per call
   (min over blocks of 200 calls); with JAX's default asynchronous CPU dispatch and with
   ``jax_cpu_enable_async_dispatch = False`` (a per-process setting, made before JAX starts);
+  and with the default dispatch in a worker left free to use both cores (``--unpinned``: the
+  latency a robot-loop process with a spare core sees, judged on wall time);
 - *vmap*: ``jax.vmap`` of ``ekf`` over 1000 Monte Carlo noise realisations of a 200-sample
   stretch, per run-step.
 
@@ -280,12 +282,14 @@ def _run(python: str, *args: str) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
-def _best_of(results: list[dict]) -> dict:
+def _best_of(results: list[dict], key=None) -> dict:
     """Merge one worker's results over the alternating rounds: each timed row (a dict with
     ``us_per_step_cpu_min`` or ``us_per_call_cpu_min``, at the top or under ``rows``) is the
-    round where its minimum CPU time was least; everything else is the first round's.  Every
-    worker runs once per round, in turn, so peers see the same phases of a shared machine."""
-    key = lambda r: r.get("us_per_step_cpu_min", r.get("us_per_call_cpu_min"))  # noqa: E731
+    round where its minimum CPU time (or ``key(row)``) was least; everything else is the first
+    round's.  Every worker runs once per round, in turn, so peers see the same phases of a
+    shared machine."""
+    if key is None:
+        key = lambda r: r.get("us_per_step_cpu_min", r.get("us_per_call_cpu_min"))  # noqa: E731
     out = dict(results[0])
     if "rows" in out:
         out["rows"] = {
@@ -308,7 +312,7 @@ def main() -> None:
         make_data(data)
         x_true = np.load(data)["x"]
         print("data ready", flush=True)
-        runs = {"jx": [], "dx": [], "on_async": [], "on_sync": []}
+        runs = {"jx": [], "dx": [], "on_async": [], "on_sync": [], "on_free": []}
         for r in range(ROUNDS):
             runs["jx"].append(_run(sys.executable, "--worker", "jaxfusion", "--data", data))
             runs["dx"].append(_run(REF_PY, "--worker", "dynamax", "--data", data))
@@ -316,9 +320,13 @@ def main() -> None:
             runs["on_sync"].append(
                 _run(sys.executable, "--worker", "online", "--sync", "--data", data)
             )
+            runs["on_free"].append(
+                _run(sys.executable, "--worker", "online", "--unpinned", "--data", data)
+            )
             print(f"round {r + 1}/{ROUNDS} done", flush=True)
         jx, dx = _best_of(runs["jx"]), _best_of(runs["dx"])
         on_async, on_sync = _best_of(runs["on_async"]), _best_of(runs["on_sync"])
+        on_free = _best_of(runs["on_free"], key=lambda r: r["us_per_call"])  # wall median
 
     a, b = np.asarray(jx.pop("plain_filtered_means")), np.asarray(dx.pop("filtered_means"))
     agree = float(np.abs(a - b)[100:].max())  # after the first, ill-conditioned updates
@@ -354,6 +362,16 @@ def main() -> None:
             "target": f"<= {TARGETS['online_us']:g} µs",
             "met": "yes" if r["us_per_call_cpu_min"] <= TARGETS["online_us"] else "no",
         })  # fmt: skip
+    r = on_free  # latency = wall time: its CPU time also counts XLA's worker thread
+    rows.append({
+        "what": "online step, NumPy in/out",
+        "implementation": "ekf_online, async dispatch (default), unpinned: 2 cores (wall)",
+        "us_per_step": r["us_per_call"], "us_per_step_min": r["us_per_call_min"],
+        "us_per_step_cpu": r["us_per_call_cpu"], "compile_s": r["compile_s"],
+        "us_per_step_cpu_min": r["us_per_call_cpu_min"],
+        "target": f"<= {TARGETS['online_us']:g} µs (wall median)",
+        "met": "yes" if r["us_per_call"] <= TARGETS["online_us"] else "no",
+    })  # fmt: skip
     vt = TARGETS["vmap_us"]
     add("vmap, 1000 runs x 200", "dynamax (plain f/h)", D["vmap"])
     for lab, impl in (("plain", "jaxfusion, plain f/h"), ("model1", "jaxfusion, model 1")):
@@ -410,7 +428,14 @@ per call, over {ONLINE_BLOCKS} x 2 blocks of {ONLINE_CALLS} calls (min and media
 *async*: JAX's default
 CPU dispatch (the step runs on a worker thread and the result is waited for); *sync*:
 `jax.config.update("jax_cpu_enable_async_dispatch", False)` set before JAX starts (a setting
-for the robot-loop process; the library does not change it).  *vmap*: `jax.vmap(ekf)` over
+for the robot-loop process; the library does not change it); *unpinned*: the async worker
+alone not pinned to one core (the process may use both cores and XLA's default thread pool),
+as a robot-loop process with a core to spare runs it: the step runs on XLA's worker thread on
+the other core while the caller waits, so that no thread gives up its core (on one core each
+call costs two context switches, measured: ~1 voluntary and ~1 involuntary per call); both
+threads are busy, so the CPU time is about twice the wall time, and the latency — the
+*wall* time — is what the target is judged on (wall median).
+*vmap*: `jax.vmap(ekf)` over
 {VMAP_RUNS} noise realisations of a {VMAP_N}-sample stretch, per run-step.
 
 Targets (issue 3): EKF and EKS >= {sp:g}x dynamax per step; online step
@@ -447,9 +472,10 @@ if __name__ == "__main__":
     ap.add_argument("--worker", choices=["jaxfusion", "dynamax", "online"], help=argparse.SUPPRESS)
     ap.add_argument("--data", help=argparse.SUPPRESS)
     ap.add_argument("--sync", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--unpinned", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--all-cores", action="store_true", help="do not pin the workers to one core")
     a = ap.parse_args()
-    if a.worker and not a.all_cores:
+    if a.worker and not a.all_cores and not a.unpinned:
         sys.path.insert(0, HERE)
         from _util import one_core
 

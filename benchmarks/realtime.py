@@ -362,8 +362,10 @@ the same vectorised arithmetic (model 2's `h`: trigonometry and a 6-step Newton 
 particle); the ratio is bounded by how much faster XLA runs that than NumPy, plus the
 difference in fixed per-step overhead.  Our scan is one kernel up to 256 particles (no
 per-operation dispatch: the 100-particle row), the online step at every size; above 256 the
-scan is XLA's ordinary program, whose per-particle arithmetic (the random draws, `h`, the
-resampling search) sets the pace, so the ratio falls as the cloud grows.
+scan is XLA's ordinary program (resampling from offspring counts, no search), whose
+per-particle arithmetic sets the pace, so the ratio falls as the cloud grows: measured at 1000
+particles by ablation in one process, ~35 µs of a ~94 µs step are model 2's `h` and ~20-35 µs
+the random draws (threefry bits for 2000 uniforms ~11 µs, the Box-Muller transform ~8 µs).
 """
     write_results(
         "realtime",
