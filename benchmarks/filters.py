@@ -353,25 +353,22 @@ def main() -> None:
             (f">= {sp:g}x dynamax", "yes" if spl >= sp else "no"))  # fmt: skip
         add(label, "jaxfusion, model 1 (structured)", r1, D[name],
             (f">= {sp:g}x dynamax", "yes" if s1 >= sp else "no"))  # fmt: skip
-    for label, r in (("async dispatch (default)", on_async), ("sync dispatch", on_sync)):
+
+    def online_row(label, r, judged_on, target):
         rows.append({
             "what": "online step, NumPy in/out", "implementation": f"ekf_online, {label}",
             "us_per_step": r["us_per_call"], "us_per_step_min": r["us_per_call_min"],
             "us_per_step_cpu": r["us_per_call_cpu"], "compile_s": r["compile_s"],
-            "us_per_step_cpu_min": r["us_per_call_cpu_min"],
-            "target": f"<= {TARGETS['online_us']:g} µs",
-            "met": "yes" if r["us_per_call_cpu_min"] <= TARGETS["online_us"] else "no",
+            "us_per_step_cpu_min": r["us_per_call_cpu_min"], "target": target,
+            "met": "yes" if r[judged_on] <= TARGETS["online_us"] else "no",
         })  # fmt: skip
-    r = on_free  # latency = wall time: its CPU time also counts XLA's worker thread
-    rows.append({
-        "what": "online step, NumPy in/out",
-        "implementation": "ekf_online, async dispatch (default), unpinned: 2 cores (wall)",
-        "us_per_step": r["us_per_call"], "us_per_step_min": r["us_per_call_min"],
-        "us_per_step_cpu": r["us_per_call_cpu"], "compile_s": r["compile_s"],
-        "us_per_step_cpu_min": r["us_per_call_cpu_min"],
-        "target": f"<= {TARGETS['online_us']:g} µs (wall median)",
-        "met": "yes" if r["us_per_call"] <= TARGETS["online_us"] else "no",
-    })  # fmt: skip
+
+    ot = TARGETS["online_us"]
+    for label, r in (("async dispatch (default)", on_async), ("sync dispatch", on_sync)):
+        online_row(label, r, "us_per_call_cpu_min", f"<= {ot:g} µs")
+    # unpinned: latency = wall time (its CPU time also counts XLA's worker thread)
+    online_row("async dispatch (default), unpinned: 2 cores (wall)", on_free, "us_per_call",
+               f"<= {ot:g} µs (wall median)")  # fmt: skip
     vt = TARGETS["vmap_us"]
     add("vmap, 1000 runs x 200", "dynamax (plain f/h)", D["vmap"])
     for lab, impl in (("plain", "jaxfusion, plain f/h"), ("model1", "jaxfusion, model 1")):
