@@ -82,15 +82,16 @@ def _inverse_cdf_normalised(W: Float[Array, " N"], u: Float[Array, " n"]) -> Arr
     return jnp.minimum(idx, W.shape[0] - 1).astype(jnp.int32)
 
 
+def _offsets(name: str, key: PRNGKeyArray, n: int, dtype) -> Array:
+    """The uniform draws of scheme ``name``: ``V ()`` (systematic), ``V_j (n,)`` (stratified),
+    the points ``U_j (n,)`` themselves (multinomial)."""
+    return jax.random.uniform(key, () if name == "systematic" else (n,), dtype=dtype)
+
+
 def _uniforms(name: str, key: PRNGKeyArray, n: int, dtype) -> Float[Array, " n"]:
     """The ``n`` points ``U_j`` of scheme ``name`` (module docstring)."""
-    if name == "systematic":
-        v = jax.random.uniform(key, (), dtype=dtype)
-        return (jnp.arange(n, dtype=dtype) + v) / n
-    if name == "stratified":
-        v = jax.random.uniform(key, (n,), dtype=dtype)
-        return (jnp.arange(n, dtype=dtype) + v) / n
-    return jax.random.uniform(key, (n,), dtype=dtype)
+    v = _offsets(name, key, n, dtype)
+    return v if name == "multinomial" else (jnp.arange(n, dtype=dtype) + v) / n
 
 
 def _cdf(W: Float[Array, " N"]) -> Float[Array, " N"]:
@@ -118,13 +119,11 @@ def _ancestors_by_counts(name: str, key: PRNGKeyArray, W: Float[Array, " N"], n:
     the rounding of a point within an ulp of a cumulative weight.
     """
     N = W.shape[0]
-    dtype = W.dtype
     c = _cdf(W)
+    v = _offsets(name, key, n, W.dtype)  # the search's draws (_uniforms)
     if name == "systematic":
-        v = jax.random.uniform(key, (), dtype=dtype)
         m = jnp.clip(jnp.ceil(n * c - v), 0, n).astype(jnp.int32)
     else:
-        v = jax.random.uniform(key, (n,), dtype=dtype)
         f = jnp.floor(n * c)
         fi = jnp.clip(f, 0, n - 1).astype(jnp.int32)
         m = jnp.where(f >= n, n, (f + (v[fi] < n * c - f)).astype(jnp.int32))
