@@ -214,13 +214,26 @@ def worker_jaxfusion(data: str) -> dict:
 
     ys_mc = jnp.asarray(d["ys_mc"])
     us_mc = us[:VMAP_N]
-    for label, model in (("model1", m1), ("plain", plain)):
-        fn = jax.vmap(lambda y, m=model: jf.ekf(m, y, us_mc).filtered_means)
-        c, comp = compile_timed(fn, ys_mc)
+    means = {}
+    for label, model, dt in (
+        ("model1", m1, jnp.float64),
+        ("plain", plain, jnp.float64),
+        ("model1_f32", m1.astype(jnp.float32), jnp.float32),  # the model's dtype: float32
+    ):
+        y_mc, u_mc = ys_mc.astype(dt), us_mc.astype(dt)
+        fn = jax.vmap(lambda y, m=model, u=u_mc: jf.ekf(m, y, u).filtered_means)
+        c, comp = compile_timed(fn, y_mc)
         rows[f"{label}_vmap"] = {
             "compile_s": comp,
-            **_per_step(_timing(c, ys_mc), VMAP_RUNS * VMAP_N),
+            **_per_step(_timing(c, y_mc), VMAP_RUNS * VMAP_N),
         }
+        means[label] = np.asarray(c(y_mc), np.float64)
+    # float32 against float64: RMS difference of the filtered means over the runs, per state,
+    # as a fraction of float64's RMS error against the true states (the largest over states)
+    x_mc = np.asarray(d["x"][:VMAP_N])
+    err = np.sqrt(np.mean((means["model1"] - x_mc) ** 2, axis=(0, 1)))
+    diff = np.sqrt(np.mean((means["model1_f32"] - means["model1"]) ** 2, axis=(0, 1)))
+    checks["vmap_float32_vs_float64_rms_diff_over_error"] = float(np.max(diff / err))
     return {
         "rows": rows,
         "checks": checks,
@@ -371,7 +384,11 @@ def main() -> None:
                f"<= {ot:g} µs (wall median)")  # fmt: skip
     vt = TARGETS["vmap_us"]
     add("vmap, 1000 runs x 200", "dynamax (plain f/h)", D["vmap"])
-    for lab, impl in (("plain", "jaxfusion, plain f/h"), ("model1", "jaxfusion, model 1")):
+    for lab, impl in (
+        ("plain", "jaxfusion, plain f/h"),
+        ("model1", "jaxfusion, model 1"),
+        ("model1_f32", "jaxfusion, model 1, float32"),
+    ):
         r = J[f"{lab}_vmap"]
         add("vmap, 1000 runs x 200", impl, r, D["vmap"],
             (f"<= {vt:g} µs/run-step", "yes" if r[key] <= vt else "no"))  # fmt: skip
@@ -433,7 +450,11 @@ call costs two context switches, measured: ~1 voluntary and ~1 involuntary per c
 threads are busy, so the CPU time is about twice the wall time, and the latency — the
 *wall* time — is what the target is judged on (wall median).
 *vmap*: `jax.vmap(ekf)` over
-{VMAP_RUNS} noise realisations of a {VMAP_N}-sample stretch, per run-step.
+{VMAP_RUNS} noise realisations of a {VMAP_N}-sample stretch, per run-step (float64; also model 1 in
+float32 — `model.astype(jnp.float32)`, data cast — whose filtered means differ from
+float64's by at most {checks["vmap_float32_vs_float64_rms_diff_over_error"]:.1%} of float64's
+RMS error against the true states, per state, RMS over the runs; the issue's target is read
+on the float64 row).
 
 Targets (issue 3): EKF and EKS >= {sp:g}x dynamax per step; online step
 <= {TARGETS["online_us"]:g} µs; vmap <= {vt:g} µs per run-step.
