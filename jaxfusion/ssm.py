@@ -57,6 +57,12 @@ class NonlinearGaussianSSM(eqx.Module):
     The constructor checks shapes always and symmetry/definiteness when the arrays are
     concrete, raising ``ValueError`` naming the offending argument.  ``eqx.tree_at`` replaces
     fields without re-running the checks; the filters call :meth:`check` on entry.
+
+    Structure hooks (optional, for speed; they must agree with the plain definitions): ``f``
+    or ``h`` with a ``value_and_jacobian(x, u)`` attribute supplies its own Jacobian
+    (:func:`jaxfusion.filters._core.value_and_jacobian`), ``G`` with a
+    ``process_cov(x, Qs)`` attribute its own ``G(x) Qs G(x)^T``
+    (:func:`jaxfusion.filters._core.noise_cov`).
     """
 
     f: Callable

@@ -266,6 +266,63 @@ def test_model1_noise_map_is_torque_disturbance():
     np.testing.assert_array_equal(G[4:6, 2:4], 0.0)
 
 
+@pytest.mark.parametrize("bias", [False, True])
+def test_model1_structured_process_covariance(bias):
+    """``G.process_cov`` (the non-zero block only) equals the dense ``G Q G^T`` for any
+    ``Q``, cross terms included, and the filters' ``noise_cov`` takes it."""
+    from jaxfusion.filters._core import noise_cov
+
+    model = M.nonlinear(ROBOT, TS, bias=bias)
+    nx, nv = model.nx, model.nv
+    x = jnp.concatenate([moving_state(), 1e-3 * jnp.arange(nx - 8.0)])
+    A = np.random.default_rng(3).standard_normal((nv, nv))
+    Q = jnp.asarray(A @ A.T + nv * np.eye(nv))
+    G = np.asarray(model.noise_map(x))
+    dense = G @ np.asarray(Q) @ G.T
+    fast = np.asarray(model.G.process_cov(x, Q))
+    assert fast.shape == (nx, nx)
+    np.testing.assert_allclose(fast, dense, rtol=1e-13, atol=1e-13 * np.abs(dense).max())
+    np.testing.assert_array_equal(fast[:4], 0.0)
+    got = np.asarray(noise_cov(model.G, x, Q, 0.7))
+    np.testing.assert_allclose(got, 0.7 * dense, rtol=1e-13, atol=1e-13 * np.abs(dense).max())
+    ref = np.asarray(eqx.tree_at(lambda m: m.Q, model, Q).transition_cov(x, 0.7))
+    np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-13 * np.abs(dense).max())
+
+
+def test_noise_cov_uses_a_process_cov_hook_and_falls_back_to_the_product():
+    from jaxfusion.filters._core import noise_cov
+
+    x, Q = jnp.ones(3), jnp.diag(jnp.array([1.0, 2.0]))
+    Gm = jnp.array([[1.0, 0.0], [0.5, 1.0], [0.0, 2.0]])
+
+    class Hooked:
+        def __call__(self, x):
+            return Gm
+
+        def process_cov(self, x, Qs):
+            return jnp.full((3, 3), jnp.sum(Qs))  # a sentinel, not G Q G^T
+
+    np.testing.assert_array_equal(noise_cov(Hooked(), x, Q, 2.0), jnp.full((3, 3), 6.0))
+    np.testing.assert_allclose(noise_cov(lambda x: Gm, x, Q, 2.0), 2.0 * Gm @ Q @ Gm.T)
+    np.testing.assert_array_equal(noise_cov(None, x, Q, 2.0), 2.0 * Q)
+
+
+def test_ekf_and_eks_with_the_hook_equal_a_plain_noise_map(sim1):
+    log = sim1.log
+    ys, us = log.y[:300], log.u[:300]
+    model = M.nonlinear(ROBOT, TS, qa0=log.x[0, 0:2])
+    plain = eqx.tree_at(lambda m: m.G, model, lambda x, mod=model.G.model: mod.G(x))
+    assert not hasattr(plain.G, "process_cov")
+    from jaxfusion.filters import eks
+
+    a, b = eks(model, ys, us), eks(plain, ys, us)
+    for u, v in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-10, atol=1e-14)
+    fa, fb = ekf(model, ys, us), ekf(plain, ys, us)
+    np.testing.assert_allclose(fa.filtered_covs, fb.filtered_covs, rtol=1e-10, atol=1e-18)
+    np.testing.assert_allclose(fa.log_likelihood, fb.log_likelihood, rtol=1e-12)
+
+
 # ---------------------------------------------------------------------------------------
 # Model 2
 # ---------------------------------------------------------------------------------------

@@ -7,7 +7,9 @@ callables, never a model, hold no state, and are safe under ``jit``, ``vmap`` an
 
 Numerics (STYLE §8): Jacobians by forward-mode autodiff (one ``jacfwd`` per function, which also
 yields the function value; or the function's own ``value_and_jacobian``, see
-:func:`value_and_jacobian`), one Cholesky factor of the innovation covariance, triangular solves
+:func:`value_and_jacobian`; the process covariance likewise from the noise map's own
+``process_cov``, see :func:`noise_cov`), one Cholesky factor of the innovation covariance,
+triangular solves
 instead of inverses, the Joseph form for the posterior covariance, one symmetrisation per
 covariance produced.  Speed: per step the cost on a CPU is the number of XLA kernels, not the
 arithmetic, so the small products (``jaxfusion._fusion.small_matmul``) and factorisations
@@ -28,7 +30,14 @@ from .._fusion import batch_specialised
 from .._fusion import small_matmul as _mm
 from .._types import Array, Float
 
-__all__ = ["cho_solve", "measurement_update", "predict", "process_cov", "value_and_jacobian"]
+__all__ = [
+    "cho_solve",
+    "measurement_update",
+    "noise_cov",
+    "predict",
+    "process_cov",
+    "value_and_jacobian",
+]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -197,6 +206,25 @@ def process_cov(G: Float[Array, "nx nv"] | None, Q: Float[Array, "nv nv"], q_sca
     if G is None:
         return q_scale * Q
     return _mm(_mm(G, q_scale * Q), G.T)
+
+
+def noise_cov(
+    G: Callable | None, x: Float[Array, " nx"], Q: Float[Array, "nv nv"], q_scale=1.0
+) -> Float[Array, "nx nx"]:
+    r"""Process covariance :math:`G(x)\,(s Q)\,G(x)^\top` at the state ``x`` for a noise map
+    ``G`` (``s Q`` when ``G`` is None), :math:`s` = ``q_scale``.
+
+    Structure-aware fast path, as for :func:`value_and_jacobian`: if ``G`` has a
+    ``process_cov(x, Qs) -> (nx, nx)`` attribute it is called with ``Qs = q_scale * Q`` and
+    must return ``G(x) Qs G(x)^T`` (a model whose noise map has zero rows, say, computes the
+    non-zero block only); otherwise :func:`process_cov` of ``G(x)``.
+    """
+    if G is None:
+        return q_scale * Q
+    custom = getattr(G, "process_cov", None)
+    if custom is not None:
+        return jnp.asarray(custom(x, q_scale * Q))
+    return process_cov(jnp.asarray(G(x)), Q, q_scale)
 
 
 def predict(

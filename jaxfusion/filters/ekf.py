@@ -34,7 +34,7 @@ from .._checks import as_array, check_finite, check_positive, is_concrete
 from .._fusion import one_kernel
 from .._types import Array, Float
 from ..ssm import FilterResult, NonlinearGaussianSSM
-from ._core import measurement_update, predict, process_cov
+from ._core import measurement_update, noise_cov, predict
 from ._online import OnlineArgs, aot_compile
 
 __all__ = ["EKFState", "OnlineEKF", "ekf", "ekf_init", "ekf_online", "ekf_step"]
@@ -159,8 +159,7 @@ def _step(model: NonlinearGaussianSSM, state: EKFState, inputs, keep_F: bool = F
         u = jnp.zeros((0,), dtype)
     R = model.R if R is None else R
     m_f, P_f, ll = measurement_update(state.mean, state.cov, y, model.h, u, R)
-    Gx = None if model.G is None else model.noise_map(m_f)
-    Qx = process_cov(Gx, model.Q, 1.0 if q_scale is None else q_scale)  # transition_cov(m_f)
+    Qx = noise_cov(model.G, m_f, model.Q, 1.0 if q_scale is None else q_scale)  # G Q G^T at m_f
     m_p, P_p, F = predict(m_f, P_f, model.f, u, Qx)
     new = EKFState(
         m_p.astype(dtype),

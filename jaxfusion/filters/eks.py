@@ -36,7 +36,7 @@ from .._fusion import one_kernel
 from .._types import Array, Float
 from ..ssm import NonlinearGaussianSSM, SmootherResult
 from . import _batched as bl
-from ._core import _mm, _solve_unrolled, _symmetrise, process_cov
+from ._core import _mm, _solve_unrolled, _symmetrise, noise_cov
 from .ekf import _dtype, _forward, _prepare
 
 __all__ = ["eks"]
@@ -59,9 +59,8 @@ def _rts_step(model, carry, inputs):
     if P_f.dtype == jnp.float64:
         P_s = _symmetrise(P_f + _mm(_mm(J, Ps_next - P_pn), Jt))
     else:  # the positive semidefinite sum (module docstring)
-        Gx = None if model.G is None else model.noise_map(m_f)
         q = u_q[1]  # q_scale_k or None
-        Qx = process_cov(Gx, model.Q, 1.0 if q is None else q)
+        Qx = noise_cov(model.G, m_f, model.Q, 1.0 if q is None else q)
         A = jnp.eye(nx, dtype=P_f.dtype) - _mm(J, F)
         P_s = _symmetrise(_mm(_mm(A, P_f), A.T) + _mm(_mm(J, Qx + Ps_next), Jt))
     m_s = m_f + _mm(J, ms_next - m_pn)

@@ -90,6 +90,25 @@ def diag_sq(*std, dtype=None):
     return jnp.diag(jnp.asarray(std, dtype=dtype) ** 2)
 
 
+class NoiseMap(eqx.Module):
+    """``model.G`` of an estimation model as a callable ``x -> G(x) (nx, nv)`` that also offers
+    the structure-aware ``process_cov(x, Qs) -> G(x) Qs G(x)^T`` the filters look for
+    (:func:`jaxfusion.filters._core.noise_cov`), from the model's ``G_process_cov`` method."""
+
+    model: eqx.Module
+
+    def __call__(self, x):
+        return self.model.G(x)
+
+    def process_cov(self, x, Qs):
+        return self.model.G_process_cov(x, Qs)
+
+    @property
+    def __self__(self) -> eqx.Module:
+        """The model the noise map belongs to (as for a bound method)."""
+        return self.model
+
+
 class WithJacobian(eqx.Module):
     """``model.f`` or ``model.h`` of an estimation model as a callable ``(x, u) -> value`` that
     also offers the structure-aware ``value_and_jacobian(x, u)`` the filters look for
