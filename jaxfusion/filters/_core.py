@@ -9,12 +9,11 @@ Numerics (STYLE §8): Jacobians by forward-mode autodiff (one ``jacfwd`` per fun
 yields the function value; or the function's own ``value_and_jacobian``, see
 :func:`value_and_jacobian`; the process covariance likewise from the noise map's own
 ``process_cov``, see :func:`noise_cov`), one Cholesky factor of the innovation covariance,
-triangular solves
-instead of inverses, the Joseph form for the posterior covariance, one symmetrisation per
-covariance produced.  Speed: per step the cost on a CPU is the number of XLA kernels, not the
-arithmetic, so the small products (``jaxfusion._fusion.small_matmul``) and factorisations
-below are written to fuse (see the note on ``_cholesky``); measured, this roughly halves the
-filter's own time per step at nx = 8 against plain ``@`` / LAPACK.
+triangular solves instead of inverses, the Joseph form for the posterior covariance, one
+symmetrisation per covariance produced.  Speed: per step the cost on a CPU is the number of
+XLA kernels, not the arithmetic, so the small products (``jaxfusion._fusion.small_matmul``)
+and factorisations below are written to fuse (see the note on ``_cholesky``); measured, this
+roughly halves the filter's own time per step at nx = 8 against plain ``@`` / LAPACK.
 """
 
 from __future__ import annotations
