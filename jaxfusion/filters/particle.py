@@ -748,6 +748,12 @@ def _init(model: NonlinearGaussianSSM, key, n: int) -> ParticleFilterState:
 _ONE_KERNEL_MAX_PARTICLES = 256
 
 
+def _scan_is_one_kernel(num_particles: int) -> bool:
+    """Whether ``particle_filter``'s scan compiles as one kernel at this size (above it, the
+    ordinary program, where resampling goes by offspring counts; ``pf_step`` follows it)."""
+    return num_particles <= _ONE_KERNEL_MAX_PARTICLES
+
+
 @eqx.filter_jit
 def _pf_jit(model, ys, us, key, num_particles, proposal, resampling, ess_threshold, linearise_at):
     model = model.astype(_dtype(model))
@@ -756,7 +762,7 @@ def _pf_jit(model, ys, us, key, num_particles, proposal, resampling, ess_thresho
     u0 = jnp.zeros((0,), dtype) if us is None else us[0]
     _check_output_shapes(model, model.m0, u0)
     factors = _factors(model)
-    kernel = num_particles <= _ONE_KERNEL_MAX_PARTICLES  # the scan as one kernel (below)
+    kernel = _scan_is_one_kernel(num_particles)
 
     def step(state, inputs):
         y, u = inputs
@@ -930,7 +936,7 @@ def _pf_step_jit(model, state, y, u, proposal, resampling, ess_threshold, linear
         ess_threshold,
         linearise_at,
         # as the scan at this size (_pf_jit), so that stepping reproduces it
-        resample_by_counts=state.particles.shape[0] > _ONE_KERNEL_MAX_PARTICLES,
+        resample_by_counts=not _scan_is_one_kernel(state.particles.shape[0]),
     )
     return new, mean, cov
 
