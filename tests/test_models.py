@@ -306,6 +306,13 @@ def test_noise_cov_uses_a_process_cov_hook_and_falls_back_to_the_product():
     np.testing.assert_allclose(noise_cov(lambda x: Gm, x, Q, 2.0), 2.0 * Gm @ Q @ Gm.T)
     np.testing.assert_array_equal(noise_cov(None, x, Q, 2.0), 2.0 * Q)
 
+    class WrongShape(Hooked):
+        def process_cov(self, x, Qs):
+            return Qs  # (nv, nv), not (nx, nx)
+
+    with pytest.raises(ValueError, match=r"G.process_cov must return shape \(3, 3\)"):
+        noise_cov(WrongShape(), x, Q)
+
 
 def test_ekf_and_eks_with_the_hook_equal_a_plain_noise_map(sim1):
     log = sim1.log

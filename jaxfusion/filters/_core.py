@@ -217,12 +217,19 @@ def noise_cov(
     ``process_cov(x, Qs) -> (nx, nx)`` attribute it is called with ``Qs = q_scale * Q`` and
     must return ``G(x) Qs G(x)^T`` (a model whose noise map has zero rows, say, computes the
     non-zero block only); otherwise :func:`process_cov` of ``G(x)``.
+
+    Raises:
+        ValueError: (at trace time) if the hook returns a shape other than ``(nx, nx)``.
     """
     if G is None:
         return q_scale * Q
     custom = getattr(G, "process_cov", None)
     if custom is not None:
-        return jnp.asarray(custom(x, q_scale * Q))
+        out = jnp.asarray(custom(x, q_scale * Q))
+        nx = x.shape[0]
+        if out.shape != (nx, nx):
+            raise ValueError(f"G.process_cov must return shape ({nx}, {nx}), got {out.shape}")
+        return out
     return process_cov(jnp.asarray(G(x)), Q, q_scale)
 
 
