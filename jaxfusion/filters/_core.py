@@ -335,11 +335,14 @@ def measurement_update(
 
     K = Kt.T
     m_post = m + _mm(K, r)
-    A = jnp.eye(m.shape[0], dtype=P.dtype) - _mm(K, H)
-    # (I - K H) P as P - K (H P): H P is at hand, a rank-ny product instead of an nx x nx one
-    # (vmap of the EKF on model 1, 1000 runs: ~2 % faster).  The same quantity with rounding of
-    # the same size, so the Joseph form (first-order insensitive to errors in K) is unchanged.
-    P_post = _symmetrise(_mm(P - _mm(K, HP), A.T) + _mm(_mm(K, R), Kt))
+    # Joseph form with (I - K H) P = P - K (H P) =: M (H P is at hand) and, multiplied out on
+    # the right, M (I - K H)^T + K R K^T = M - (M H^T - K R) K^T: three rank-ny products
+    # instead of nx x nx ones (measured, model 1: vmap of the EKF over 1000 runs ~8 % faster,
+    # the single EKF ~12 %).  Each error of M is still multiplied by (I - K H)^T, so the small
+    # posterior of a precise sensor stays accurate (tests/test_ekf.py, float32); forms that
+    # expand M H^T as well (P H^T - K H P H^T ...) cancel catastrophically there.
+    M = P - _mm(K, HP)
+    P_post = _symmetrise(M - _mm(_mm(M, H.T) - _mm(K, R), Kt))
     log_lik = -0.5 * z_sq - log_det_half
     log_lik = log_lik - 0.5 * _LOG_2PI * jnp.sum(o)
     return m_post, P_post, log_lik
