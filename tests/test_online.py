@@ -4,6 +4,7 @@ of the plain functions, and a plain matrix product under ``vmap``."""
 
 from types import SimpleNamespace
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -243,6 +244,37 @@ def test_dynamics_pieces_equal_jacfwd():
         ref = jax.jacfwd(lambda *a: R.accelerometer(ROBOT, *a), argnums=(0, 1, 2))(qa, qda, qdda)
         for a_, b_ in zip(jacs, ref, strict=True):
             assert _rel(a_, b_) < 1e-12
+
+
+def _acc_jacobians_by_autodiff(robot, qa, qda, qdda):
+    return jax.jacfwd(lambda *a: R.accelerometer(robot, *a), argnums=(0, 1, 2))(qa, qda, qdda)
+
+
+def _acc_jacobians_closed_form(robot, qa, qda, qdda):
+    return accelerometer_and_jacobians(robot, qa, qda, qdda)[1]
+
+
+def test_accelerometer_closed_form_jacobians_equal_jacfwd_for_any_mount():
+    # The default mount has acc_angle = 0 (sin 0 = 0 would hide a sign error in its terms):
+    # turned and offset mounts, and the gradient through the closed form w.r.t. the mount.
+    rng = np.random.default_rng(7)
+    for angle, pos in ((0.3, (1.1, -0.07)), (-2.0, (0.4, 0.2)), (np.pi / 2, (1.3, 0.0))):
+        robot = eqx.tree_at(
+            lambda r: (r.acc_angle, r.acc_pos), ROBOT, (jnp.asarray(angle), jnp.asarray(pos))
+        )
+        for _ in range(4):
+            args = tuple(jnp.asarray(rng.normal(0, s, 2)) for s in (1.5, 2.0, 50.0))
+            y, jacs = accelerometer_and_jacobians(robot, *args)
+            _close(y, R.accelerometer(robot, *args), 1e-14)
+            for a_, b_ in zip(jacs, _acc_jacobians_by_autodiff(robot, *args), strict=True):
+                assert _rel(a_, b_) < 1e-12
+        W = jnp.asarray(rng.normal(size=(3, 2, 2)))  # a norm would not see acc_angle
+        grads = [
+            jax.grad(lambda r, fn=fn, W=W, a=args: jnp.sum(W * jnp.stack(fn(r, *a))))(robot)
+            for fn in (_acc_jacobians_closed_form, _acc_jacobians_by_autodiff)
+        ]
+        for leaf in ("acc_angle", "acc_pos", "l"):
+            assert _rel(getattr(grads[0], leaf), getattr(grads[1], leaf)) < 1e-12
 
 
 def test_ekf_with_structured_jacobians_equals_autodiff_jacobians(sim1):

@@ -22,7 +22,6 @@ sensor point) and against finite differences of the sensor point's path.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 from .._fusion import sincos
@@ -58,19 +57,7 @@ def accelerometer(
     # Two sines and two cosines of the arm angles (:func:`~jaxfusion.robot.kinematics.arm_trig`)
     # instead of the nested ``jvp``s of :func:`~jaxfusion.robot.kinematics.point_acceleration`
     # (to which it is equal; tested).
-    _, _, s2, c2, s12, c12 = arm_trig(qa)
-    sa, ca = sincos(robot.acc_angle)
-    sb, cb = s2 * ca + c2 * sa, c2 * ca - s2 * sa  # beta = q2 + acc_angle
-    st, ct = s12 * ca + c12 * sa, c12 * ca - s12 * sa  # theta = q1 + q2 + acc_angle
-    w1, w12 = qda[0], qda[0] + qda[1]
-    a1, a12 = qdda[0], qdda[0] + qdda[1]
-    l1 = robot.l[0]
-    pa, pb = robot.acc_pos[0], robot.acc_pos[1]
-    c1, c2 = l1 * a1, l1 * w1 * w1  # link 1: tangential and centripetal
-    t12, r12 = pa * a12 - pb * w12 * w12, pb * a12 + pa * w12 * w12  # link 2, in link axes
-    y_x = c1 * sb - c2 * cb + t12 * sa - r12 * ca + robot.g * st
-    y_z = c1 * cb + c2 * sb + t12 * ca + r12 * sa + robot.g * ct
-    return jnp.stack([y_x, y_z]) + robot.acc_bias
+    return _SensorTerms(robot, qa, qda, qdda).reading(robot.g) + robot.acc_bias
 
 
 def arm_acceleration_from_accelerometer(
@@ -103,12 +90,56 @@ def accelerometer_and_jacobians(
     qda: Float[Array, "2"],
     qdda: Float[Array, "2"],
 ) -> tuple[Float[Array, "2"], tuple[Array, Array, Array]]:
-    """``y_acc`` (as :func:`accelerometer`) and its 2×2 Jacobians with respect to ``qa``,
-    ``qda`` and ``qdda``, from one 6-wide forward-mode pass (the value as its auxiliary)."""
+    r"""``y_acc`` (as :func:`accelerometer`) and its 2×2 Jacobians ``d y / d qa``,
+    ``d y / d qda`` and ``d y / d qdda`` (``J[i, j] = d y_i / d x_j``), in closed form from the
+    same terms: with ``beta = q2 + acc_angle``, ``theta = q1 + beta``, only ``e(beta)`` and
+    ``e(theta)`` depend on ``qa`` (``d/dq2`` of both, ``d/dq1`` of the gravity term), the
+    centripetal terms are quadratic in ``qd1`` and ``qd12 = qd1 + qd2`` and the reading is
+    linear in ``qdd_a``.  Equal to ``jax.jacfwd`` of :func:`accelerometer` (tested); measured,
+    ~5 % of a ``vmap``-ed EKF step on model 1 faster than that 6-wide forward-mode pass.
+    """
+    t = _SensorTerms(robot, qa, qda, qdda)
+    g = robot.g
+    y = t.reading(g)
+    dy_dq = _mat2(
+        g * t.ct, t.c1 * t.cb + t.c2 * t.sb + g * t.ct,
+        -g * t.st, -t.c1 * t.sb + t.c2 * t.cb - g * t.st,
+    )  # fmt: skip
+    l1, pa, pb = robot.l[0], robot.acc_pos[0], robot.acc_pos[1]
+    dl1, dw12 = 2 * l1 * qda[0], 2 * (qda[0] + qda[1])  # d c2 / d qd1; d (qd12^2) / d qd12
+    ex, ez = -dw12 * (pb * t.sa + pa * t.ca), dw12 * (pa * t.sa - pb * t.ca)
+    dy_dw = _mat2(ex - dl1 * t.cb, ex, ez + dl1 * t.sb, ez)
+    fx, fz = pa * t.sa - pb * t.ca, pa * t.ca + pb * t.sa
+    dy_da = _mat2(fx + l1 * t.sb, fx, fz + l1 * t.cb, fz)
+    return y + robot.acc_bias, (dy_dq, dy_dw, dy_da)
 
-    def both(q, w, a):
-        y = accelerometer(robot, q, w, a)
-        return y, y
 
-    jacs, y = jax.jacfwd(both, argnums=(0, 1, 2), has_aux=True)(qa, qda, qdda)
-    return y, jacs
+def _mat2(a, b, c, d):
+    """``[[a, b], [c, d]]`` by concatenation (no scatter)."""
+    return jnp.stack([jnp.stack([a, b]), jnp.stack([c, d])])
+
+
+class _SensorTerms:
+    """The terms of :func:`accelerometer` (sensor axes): ``e(beta) = (cb, sb)``, ``e(theta) =
+    (ct, st)``, ``e(acc_angle) = (ca, sa)``, link 1's tangential ``c1 = l1 qdd1`` and
+    centripetal ``c2 = l1 qd1^2``, link 2's ``t12 = p_a qdd12 - p_b qd12^2`` and ``r12 = p_b
+    qdd12 + p_a qd12^2``."""
+
+    def __init__(self, robot, qa, qda, qdda):
+        _, _, s2, c2, s12, c12 = arm_trig(qa)
+        sa, ca = sincos(robot.acc_angle)
+        self.sa, self.ca = sa, ca
+        self.sb, self.cb = s2 * ca + c2 * sa, c2 * ca - s2 * sa  # beta = q2 + acc_angle
+        self.st, self.ct = s12 * ca + c12 * sa, c12 * ca - s12 * sa  # theta = q1 + beta
+        w1, w12 = qda[0], qda[0] + qda[1]
+        a1, a12 = qdda[0], qdda[0] + qdda[1]
+        l1, pa, pb = robot.l[0], robot.acc_pos[0], robot.acc_pos[1]
+        self.c1, self.c2 = l1 * a1, l1 * w1 * w1  # link 1: tangential and centripetal
+        self.t12 = pa * a12 - pb * w12 * w12  # link 2, in link axes
+        self.r12 = pb * a12 + pa * w12 * w12
+
+    def reading(self, g):
+        """``y_acc`` without the bias ``(2,)``, gravity ``(0, g)`` turned to sensor axes."""
+        y_x = self.c1 * self.sb - self.c2 * self.cb + self.t12 * self.sa - self.r12 * self.ca
+        y_z = self.c1 * self.cb + self.c2 * self.sb + self.t12 * self.ca + self.r12 * self.sa
+        return jnp.stack([y_x + g * self.st, y_z + g * self.ct])
