@@ -459,6 +459,34 @@ def test_measurement_update_and_predict_contract():
     _close(P1, Fref @ P @ Fref.T + Qx)
 
 
+def test_returned_covariances_are_exactly_symmetric():
+    # Inside the recursion the EKF leaves P_{k|k} as the update computes it (the prediction
+    # symmetrises F P F^T + Qx); the covariances it returns are symmetrised, single and batched.
+    model, _, ys, us = linear_problem(seed=12, N=30, NX=6, NY=3)
+    runs = jnp.stack([ys, ys + 0.1, ys - 0.2])
+    single = ekf(model, ys, us)
+    batched = jax.vmap(lambda y: ekf(model, y, us))(runs)
+    for fr in (single, batched):
+        for P in (fr.filtered_covs, fr.predicted_covs):
+            P = np.asarray(P)
+            np.testing.assert_array_equal(P, np.swapaxes(P, -1, -2))
+    _close(batched.filtered_covs[0], single.filtered_covs, 1e-12)
+    # ... and the update left unsymmetrised differs from the symmetrised one by rounding only
+    # (but does differ: the test above would see a missing symmetrisation)
+    rng = np.random.default_rng(3)
+    asym = 0.0
+    for _ in range(5):
+        m, P, R = rng.standard_normal(6), _spd(rng, 6), _spd(rng, 3, 0.1)
+        Hm = jnp.asarray(rng.standard_normal((3, 6)))
+        args = (jnp.asarray(m), jnp.asarray(P), jnp.asarray(rng.standard_normal(3)))
+        h = lambda x, u, Hm=Hm: Hm @ x
+        _, Praw, _ = measurement_update(*args, h, jnp.zeros(0), jnp.asarray(R), symmetrise=False)
+        _, Psym, _ = measurement_update(*args, h, jnp.zeros(0), jnp.asarray(R))
+        np.testing.assert_array_equal(Psym, 0.5 * (Praw + Praw.T))
+        asym = max(asym, float(np.abs(Praw - Praw.T).max()))
+    assert 0 < asym < 1e-12
+
+
 def test_float32_update_of_an_ill_conditioned_prior_keeps_the_small_posterior_accurate():
     # Encoder-like sensors: the posterior variance along the measured directions is orders of
     # magnitude below the prior's.  The factored Joseph form keeps it accurate in float32 (its

@@ -271,6 +271,8 @@ def measurement_update(
     h: Callable,
     u: Array,
     R: Float[Array, "ny ny"],
+    *,
+    symmetrise: bool = True,
 ) -> tuple[Float[Array, " nx"], Float[Array, "nx nx"], Float[Array, ""]]:
     r"""EKF measurement update of the prior ``N(m, P)`` with ``y = h(x, u) + e``, ``e ~ N(0, R)``.
 
@@ -304,6 +306,10 @@ def measurement_update(
         h: measurement function ``h(x, u) -> (ny,)``.
         u: input ``(nu,)`` (``nu`` may be 0).
         R: measurement-noise covariance ``(ny, ny)``, symmetric positive definite.
+        symmetrise: return ``(P_post + P_post^T) / 2``; ``False`` leaves the rounding-level
+            asymmetry to a caller that symmetrises later (the EKF's prediction, whose
+            ``sym(F P F^T) = F sym(P) F^T``, and its output: one pass fewer over the covariance
+            per step, ~3 % of a ``vmap``-ed EKF step on model 1, measured).
 
     Returns:
         ``(m_post (nx,), P_post (nx, nx), log_lik ())``: posterior mean and covariance and
@@ -346,7 +352,9 @@ def measurement_update(
     # posterior of a precise sensor stays accurate (tests/test_ekf.py, float32); forms that
     # expand M H^T as well (P H^T - K H P H^T ...) cancel catastrophically there.
     M = P - _mm(K, HP)
-    P_post = _symmetrise(M - _mm(_mm(M, H.T) - _mm(K, R), Kt))
+    P_post = M - _mm(_mm(M, H.T) - _mm(K, R), Kt)
+    if symmetrise:
+        P_post = _symmetrise(P_post)
     log_lik = -0.5 * z_sq - log_det_half
     log_lik = log_lik - 0.5 * _LOG_2PI * jnp.sum(o)
     return m_post, P_post, log_lik

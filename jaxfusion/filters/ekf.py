@@ -34,7 +34,7 @@ from .._checks import as_array, check_finite, check_positive, is_concrete
 from .._fusion import one_kernel
 from .._types import Array, Float
 from ..ssm import FilterResult, NonlinearGaussianSSM
-from ._core import measurement_update, noise_cov, predict
+from ._core import _symmetrise, measurement_update, noise_cov, predict
 from ._online import OnlineArgs, aot_compile
 
 __all__ = ["EKFState", "OnlineEKF", "ekf", "ekf_init", "ekf_online", "ekf_step"]
@@ -158,9 +158,12 @@ def _step(model: NonlinearGaussianSSM, state: EKFState, inputs, keep_F: bool = F
     if u is None:
         u = jnp.zeros((0,), dtype)
     R = model.R if R is None else R
-    m_f, P_f, ll = measurement_update(state.mean, state.cov, y, model.h, u, R)
+    # P_f is symmetrised for the output only: the prediction symmetrises F P_f F^T + Qx, which
+    # is the same as symmetrising P_f first (see measurement_update's ``symmetrise``).
+    m_f, P_f, ll = measurement_update(state.mean, state.cov, y, model.h, u, R, symmetrise=False)
     Qx = noise_cov(model.G, m_f, model.Q, 1.0 if q_scale is None else q_scale)  # G Q G^T at m_f
     m_p, P_p, F = predict(m_f, P_f, model.f, u, Qx)
+    P_f = _symmetrise(P_f)
     new = EKFState(
         m_p.astype(dtype),
         P_p.astype(dtype),
