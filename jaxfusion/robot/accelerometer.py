@@ -26,7 +26,7 @@ import jax.numpy as jnp
 
 from .._fusion import sincos
 from .._types import Array, Float
-from .kinematics import _matvec2, _rot, arm_trig, sensor_point
+from .kinematics import _mat2, _matvec2, _rot, arm_trig, sensor_point
 from .params import TwoLinkFlexible
 
 
@@ -112,11 +112,6 @@ def accelerometer_and_jacobians(
     fx, fz = pa * t.sa - pb * t.ca, pa * t.ca + pb * t.sa
     dy_da = _mat2(fx + l1 * t.sb, fx, fz + l1 * t.cb, fz)
     return y + robot.acc_bias, (dy_dq, dy_dw, dy_da)
-
-
-def _mat2(a, b, c, d):
-    """``[[a, b], [c, d]]`` by concatenation (no scatter)."""
-    return jnp.stack([jnp.stack([a, b]), jnp.stack([c, d])])
 
 
 class _SensorTerms:

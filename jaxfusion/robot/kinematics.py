@@ -37,6 +37,12 @@ def _matvec2(A: Float[Array, "2 2"], v: Float[Array, "2"]) -> Float[Array, "2"]:
     return A[:, 0] * v[0] + A[:, 1] * v[1]
 
 
+def _mat2(a, b, c, d) -> Array:
+    """``[[a, b], [c, d]]`` from four scalars (or equal-shaped arrays), by stacking: no
+    scatter, so that it fuses."""
+    return jnp.stack([jnp.stack([a, b]), jnp.stack([c, d])])
+
+
 def arm_trig(qa: Float[Array, "2"]) -> tuple[Array, Array, Array, Array, Array, Array]:
     """``(sin q1, cos q1, sin q2, cos q2, sin q12, cos q12)`` with ``q12 = q1 + q2``.
 
