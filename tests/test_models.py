@@ -283,6 +283,7 @@ def test_model1_structured_process_covariance(bias):
     assert fast.shape == (nx, nx)
     np.testing.assert_allclose(fast, dense, rtol=1e-13, atol=1e-13 * np.abs(dense).max())
     np.testing.assert_array_equal(fast[:4], 0.0)
+    np.testing.assert_array_equal(fast, fast.T)  # built symmetric (sparse_congruence)
     got = np.asarray(noise_cov(model.G, x, Q, 0.7))
     np.testing.assert_allclose(got, 0.7 * dense, rtol=1e-13, atol=1e-13 * np.abs(dense).max())
     ref = np.asarray(eqx.tree_at(lambda m: m.Q, model, Q).transition_cov(x, 0.7))

@@ -85,6 +85,33 @@ def velocity_noise_map(arm, motor):
     return jnp.concatenate([jnp.zeros((4, 4), vel.dtype), vel], axis=0)
 
 
+def sparse_congruence(G: list, Q, dtype):
+    r"""``G Q G^T`` ``(n, n)`` for a noise map given by its entries, ``G[i][k]`` a scalar or
+    ``None`` for a structural zero (``n`` rows of ``nv`` entries), and a dense ``Q (nv, nv)``.
+
+    Only the products with non-zero entries are formed, :math:`W_{il} = \sum_k G_{ik} Q_{kl}`
+    and :math:`B_{ij} = \sum_l W_{il} G_{jl}` for ``j >= i`` (mirrored: exactly symmetric), and
+    the entries are stacked once: elementwise arithmetic that fuses into one kernel, where
+    under ``vmap`` two batched products of small matrices, a transpose and a zero padding each
+    cost a pass over the batch (measured: model 1's process covariance in a ``vmap``-ed EKF
+    step).
+    """
+    n, nv = len(G), len(Q)
+
+    def dot(a, b):  # sum of a[k] * b[k] over the k where both are given
+        terms = [x * y for x, y in zip(a, b, strict=True) if x is not None and y is not None]
+        return sum(terms[1:], terms[0]) if terms else None
+
+    Qt = [[Q[l, k] for l in range(nv)] for k in range(nv)]  # columns of Q
+    W = [[dot(G[i], Qt[l]) for l in range(nv)] for i in range(n)]
+    zero = jnp.zeros((), dtype)
+    B = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i, n):
+            B[i][j] = B[j][i] = dot(W[i], G[j])
+    return jnp.stack([jnp.stack([zero if b is None else b.astype(dtype) for b in r]) for r in B])
+
+
 def diag_sq(*std, dtype=None):
     """``diag(std^2)``."""
     return jnp.diag(jnp.asarray(std, dtype=dtype) ** 2)

@@ -27,7 +27,6 @@ import jax
 import jax.numpy as jnp
 
 from .._checks import as_array
-from .._fusion import small_matmul
 from ..robot.accelerometer import accelerometer, accelerometer_and_jacobians
 from ..robot.dynamics import (
     _matmul2,
@@ -136,13 +135,21 @@ class NonlinearModel(eqx.Module):
 
     def G_process_cov(self, x, Qs):
         """``G(x) Qs G(x)^T`` ``(nx, nx)`` for any ``Qs (nv, nv)``, from the structure of ``G``:
-        its first four rows (the angles) are zero, so only the block of the velocity (and bias)
-        rows, ``G_r Qs G_r^T`` with ``G_r = G(x)[4:]``, is computed and zero-padded (the
-        filters' process covariance; measured: ``vmap`` of the EKF over 1000 runs ~7 % faster
-        than the full ``(nx, nv)`` products: 1.20 -> 1.12 µs per run-step)."""
-        Gr = self.G(x)[_N_ANGLES:]
-        B = small_matmul(small_matmul(Gr, Qs), Gr.T)
-        return C.blockdiag(jnp.zeros((_N_ANGLES, _N_ANGLES), B.dtype), B)
+        zero angle rows, ``T_s M_a(q_a)^{-1}`` into the arm velocities, the constant diagonal
+        ``T_s / (eta^2 J_m)`` into the motor velocities, the identity into the bias states —
+        only the products of non-zero entries, by :func:`~jaxfusion.models._common.
+        sparse_congruence` (the filters' process covariance; measured: ``vmap`` of the EKF
+        over 1000 runs ~5 % faster than the products of the velocity rows of ``G``, which were
+        ~7 % faster than the full ``(nx, nv)`` products)."""
+        a = self.Ts * mass_matrix_inverse(self.robot, x[0:2])
+        dm = self.Ts / self.robot.motor_inertia
+        nv = Qs.shape[0]
+        rows = [[None] * nv for _ in range(_N_ANGLES)]
+        rows += [[a[i, 0], a[i, 1]] + [None] * (nv - 2) for i in range(2)]
+        rows += [[None] * (2 + i) + [dm[i]] + [None] * (nv - 3 - i) for i in range(2)]
+        for b in range(x.shape[0] - N_CORE):  # bias states: identity
+            rows.append([None] * (4 + b) + [1.0] + [None] * (nv - 5 - b))
+        return C.sparse_congruence(rows, Qs, x.dtype)
 
 
 def nonlinear(
