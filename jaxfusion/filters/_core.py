@@ -323,7 +323,7 @@ def measurement_update(
     HP = _mm(H, P)  # (ny, nx); P symmetric so (P H^T)^T
     S = _symmetrise(_mm(HP, H.T) + R)  # S = H P H^T + R = L L^T
     # Missing components masked on H P and S, not on H and R: R stays the model's (one matrix
-    # for a whole batch, not one per run under vmap: ~4 % of a vmapped EKF step, measured).
+    # for a whole batch, not one per run under vmap: ~2-4 % of a vmapped EKF step, measured).
     S = S * (o[:, None] * o[None, :]) + jnp.diag(1 - o)
     HP = HP * o[:, None]
     ny = S.shape[0]

@@ -96,7 +96,7 @@ def accelerometer_and_jacobians(
     ``e(theta)`` depend on ``qa`` (``d/dq2`` of both, ``d/dq1`` of the gravity term), the
     centripetal terms are quadratic in ``qd1`` and ``qd12 = qd1 + qd2`` and the reading is
     linear in ``qdd_a``.  Equal to ``jax.jacfwd`` of :func:`accelerometer` (tested); measured,
-    ~5 % of a ``vmap``-ed EKF step on model 1 faster than that 6-wide forward-mode pass.
+    ~3-4 % of a ``vmap``-ed EKF step on model 1 faster than a 6-wide forward-mode pass.
     """
     t = _SensorTerms(robot, qa, qda, qdda)
     g = robot.g
