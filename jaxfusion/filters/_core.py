@@ -346,11 +346,12 @@ def measurement_update(
     K = Kt.T
     m_post = m + _mm(K, r)
     # Joseph form with (I - K H) P = P - K (H P) =: M (H P is at hand) and, multiplied out on
-    # the right, M (I - K H)^T + K R K^T = M - (M H^T - K R) K^T: three rank-ny products
-    # instead of nx x nx ones (measured, model 1: vmap of the EKF over 1000 runs ~8 % faster,
-    # the single EKF ~12 %).  Each error of M is still multiplied by (I - K H)^T, so the small
-    # posterior of a precise sensor stays accurate (tests/test_ekf.py, float32); forms that
-    # expand M H^T as well (P H^T - K H P H^T ...) cancel catastrophically there.
+    # the right, M (I - K H)^T + K R K^T = M - (M H^T - K R) K^T: every product has ny as one
+    # of its dimensions, none is nx x nx x nx, and I - K H is not formed (measured, model 1:
+    # vmap of the EKF over 1000 runs ~8 % faster, the single EKF ~12 %).  Each error of M is
+    # still multiplied by (I - K H)^T, so the small posterior of a precise sensor stays accurate
+    # (tests/test_ekf.py, float32); forms that expand M H^T as well (P H^T - K H P H^T ...)
+    # cancel catastrophically there.
     M = P - _mm(K, HP)
     P_post = M - _mm(_mm(M, H.T) - _mm(K, R), Kt)
     if symmetrise:
