@@ -199,7 +199,11 @@ def static_state(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[Array, 
 
 def mass_matrix_inverse(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[Array, "2 2"]:
     """``M_a(q_a)^{-1}`` in closed form (adjugate over determinant of the 2×2 SPD matrix)."""
-    M = mass_matrix(robot, qa)
+    return _inverse2(mass_matrix(robot, qa))
+
+
+def _inverse2(M: Float[Array, "2 2"]) -> Float[Array, "2 2"]:
+    """Inverse of a nonsingular 2x2 matrix: adjugate over determinant."""
     det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
     return jnp.array([[M[1, 1], -M[0, 1]], [-M[1, 0], M[0, 0]]]) / det
 
@@ -261,7 +265,7 @@ def arm_acceleration_and_jacobian(
         [-(dq + jnp.diag(Tp)), jnp.diag(Tp), -(dw + jnp.diag(d)), jnp.diag(d)],
         axis=1,
     )
-    return qdda, _matmul2(mass_matrix_inverse(robot, qa), db)
+    return qdda, _matmul2(_inverse2(M), db)  # the M of qdda, not computed again
 
 
 def state_derivative_and_jacobian(
