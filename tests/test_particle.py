@@ -302,24 +302,51 @@ def test_resampling_by_counts_float32_unbiased(name):
     assert np.mean(np.asarray(search) != np.asarray(idx)) < 1e-3
 
 
-def test_resampling_by_counts_is_chosen_where_the_scan_is_not_one_kernel(monkeypatch):
-    # The scan compiles as one kernel up to _ONE_KERNEL_MAX_PARTICLES, where a scatter would
-    # prevent that: the count form only above; pf_step follows the scan at each size.
+def test_ordinary_forms_are_chosen_where_the_scan_is_not_one_kernel(monkeypatch):
+    # The scan compiles as one kernel up to _ONE_KERNEL_MAX_PARTICLES, where a scatter or a
+    # matrix product would prevent that: the count-form resampling and the covariance as a
+    # product only above; pf_step follows the scan at each size.
     import importlib
 
     P = importlib.import_module("jaxfusion.filters.particle")
-    seen = []
+    seen, moments = [], []
+    ancestors, weighted_moments = P.ancestors_normalised, P._weighted_moments
 
     def spy(name, key, W, n, *, by_counts=False):
         seen.append((n, by_counts))
-        return rs.ancestors_normalised(name, key, W, n, by_counts=by_counts)
+        return ancestors(name, key, W, n, by_counts=by_counts)
+
+    def spy_moments(x, W, by_product=False):
+        moments.append((x.shape[0], by_product))
+        return weighted_moments(x, W, by_product)
 
     monkeypatch.setattr(P, "ancestors_normalised", spy)
+    monkeypatch.setattr(P, "_weighted_moments", spy_moments)
     big = P._ONE_KERNEL_MAX_PARTICLES + 1
     for n in (P._ONE_KERNEL_MAX_PARTICLES, big):
         particle_filter(MODEL, YS[:3], None, jax.random.key(0), n, proposal="bootstrap")
         pf_step(MODEL, pf_init(MODEL, jax.random.key(0), n), YS[0], proposal="bootstrap")
-    assert sorted(set(seen)) == [(P._ONE_KERNEL_MAX_PARTICLES, False), (big, True)]
+    expected = [(P._ONE_KERNEL_MAX_PARTICLES, False), (big, True)]
+    assert sorted(set(seen)) == expected
+    assert sorted(set(moments)) == expected
+
+
+@pytest.mark.parametrize("by_product", [False, True])
+def test_weighted_moments_against_numpy(by_product):
+    # A narrow cloud far from the origin (as a particle cloud of arm angles): the two-pass
+    # form keeps the covariance accurate where sum W x x^T - mean mean^T would cancel.
+    import importlib
+
+    P = importlib.import_module("jaxfusion.filters.particle")
+    rng = np.random.default_rng(3)
+    x = 0.5 + 1e-3 * rng.standard_normal((1000, 6)) @ rng.standard_normal((6, 6))
+    W = rng.random(1000) ** 4
+    W /= W.sum()
+    mean, cov = P._weighted_moments(jnp.asarray(x), jnp.asarray(W), by_product=by_product)
+    np.testing.assert_allclose(mean, W @ x, rtol=1e-14)
+    ref = np.cov(x.T, aweights=W, bias=True)  # sum_i W_i (x_i - mean)(x_i - mean)^T
+    np.testing.assert_allclose(cov, ref, rtol=1e-11, atol=1e-12 * np.abs(ref).max())
+    assert np.array_equal(np.asarray(cov), np.asarray(cov).T)
 
 
 def test_online_steps_equal_scan_above_the_one_kernel_size():
