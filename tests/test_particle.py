@@ -322,11 +322,11 @@ def test_ordinary_forms_are_chosen_where_the_scan_is_not_one_kernel(monkeypatch)
 
     monkeypatch.setattr(P, "ancestors_normalised", spy)
     monkeypatch.setattr(P, "_weighted_moments", spy_moments)
-    big = P._ONE_KERNEL_MAX_PARTICLES + 1
-    for n in (P._ONE_KERNEL_MAX_PARTICLES, big):
+    small = P._ONE_KERNEL_MAX_PARTICLES["bootstrap"]
+    for n in (small, small + 1):
         particle_filter(MODEL, YS[:3], None, jax.random.key(0), n, proposal="bootstrap")
         pf_step(MODEL, pf_init(MODEL, jax.random.key(0), n), YS[0], proposal="bootstrap")
-    expected = [(P._ONE_KERNEL_MAX_PARTICLES, False), (big, True)]
+    expected = [(small, False), (small + 1, True)]
     assert sorted(set(seen)) == expected
     assert sorted(set(moments)) == expected
 
@@ -350,7 +350,10 @@ def test_weighted_moments_against_numpy(by_product):
 
 
 def test_online_steps_equal_scan_above_the_one_kernel_size():
-    n = 300  # the scan's ordinary program and the count-form resampling
+    import importlib
+
+    P = importlib.import_module("jaxfusion.filters.particle")
+    n = P._ONE_KERNEL_MAX_PARTICLES["bootstrap"] + 1  # the ordinary program, count resampling
     r = particle_filter(MODEL, YS, None, jax.random.key(4), n, proposal="bootstrap")
     st = pf_init(MODEL, jax.random.key(4), n)
     means = []

@@ -328,9 +328,9 @@ def _tagged_text(text: str) -> bool:
 
 
 def test_particle_filter_on_model2_is_one_kernel_on_cpu_for_small_clouds():
-    """Every proposal's scan compiles as one kernel up to ``_ONE_KERNEL_MAX_PARTICLES``
+    """Every proposal's scan compiles as one kernel up to its ``_ONE_KERNEL_MAX_PARTICLES``
     particles (no LAPACK, dot, scatter or large reduction left in the step: a regression costs
-    ~1.5x in speed, not correctness), not above; the online step at 1000 particles too."""
+    up to ~1.5x in speed, not correctness), not above; the online step at 1000 particles too."""
     if jax.default_backend() != "cpu":
         return
     model = jf.models.linear_dynamics(jf.robot.TwoLinkFlexible(), 5e-4)
@@ -346,9 +346,10 @@ def test_particle_filter_on_model2_is_one_kernel_on_cpu_for_small_clouds():
         return _tagged_text(jax.jit(fn).lower(ys, us).as_text())
 
     for proposal, lin in (("bootstrap", "particles"), ("ekf", "particles"), ("ekf", "mean")):
+        largest = P._ONE_KERNEL_MAX_PARTICLES[proposal]
         assert tagged(64, proposal, lin), (proposal, lin)
-    assert P._ONE_KERNEL_MAX_PARTICLES < 300
-    assert not tagged(300, "bootstrap", "particles")
+        assert tagged(largest, proposal, lin), (proposal, lin, largest)
+        assert not tagged(largest + 1, proposal, lin), (proposal, lin, largest)
 
     def one_kernel_calls(monkeypatch_value):  # XLA's own small loops carry the tag too
         with pytest.MonkeyPatch.context() as mp:
