@@ -331,6 +331,19 @@ def test_ordinary_forms_are_chosen_where_the_scan_is_not_one_kernel(monkeypatch)
     assert sorted(set(moments)) == expected
 
 
+@pytest.mark.parametrize("n", [1, 7, 31, 32, 33, 1000, 1001, 1367])
+def test_sum_over_particles_equals_numpy(n):
+    # _sum_rows folds blocks of rows, then sums the rest in blocks: every remainder case
+    import importlib
+
+    P = importlib.import_module("jaxfusion.filters.particle")
+    rng = np.random.default_rng(n)
+    for m in (1, 6, 21):
+        a = rng.standard_normal((n, m))
+        got = np.asarray(P._sum_rows(jnp.asarray(a)))
+        np.testing.assert_allclose(got, a.sum(axis=0), rtol=1e-12, atol=1e-13 * np.sqrt(n))
+
+
 @pytest.mark.parametrize("by_product", [False, True])
 def test_weighted_moments_against_numpy(by_product):
     # A narrow cloud far from the origin (as a particle cloud of arm angles): the two-pass
