@@ -118,8 +118,9 @@ def numpy_model2(model, robot, us):
         )
         k, k3 = p["k"][:, None], p["k3"][:, None]
         d = tau / k
-        for _ in range(6):  # the spring inverse, as jaxfusion.robot.spring_inverse
-            d = d - (k * d + k3 * d**3 - tau) / (k + 3 * k3 * d**2)
+        for _ in range(4):  # the spring inverse, as jaxfusion.robot.spring_inverse (Halley)
+            r, s = k * d + k3 * d**3 - tau, k + 3 * k3 * d**2
+            d = d - r * s / (s * s - 3 * k3 * d * r)
         qm = np.stack([q1, q2]) + d
         # sensor point p = l1 (c1, s1) + Rot(q12) acc_pos and its acceleration
         th = q1 + q2
@@ -358,14 +359,14 @@ ESS < N/2 in both).  "EKF proposal at particles": `h` linearised at every partic
 of 7 runs, per sample) — the like-for-like comparison with `particles`' own loop over the
 record; "ours × faster" is given against both of our bootstrap rows.  {" ".join(lib_notes)}
 `particles` vectorises over the particles with NumPy, so both filters spend most of a step in
-the same vectorised arithmetic (model 2's `h`: trigonometry and a 6-step Newton solve per
+the same vectorised arithmetic (model 2's `h`: trigonometry and a 4-step Halley solve per
 particle); the ratio is bounded by how much faster XLA runs that than NumPy, plus the
 difference in fixed per-step overhead.  Our bootstrap scan is one kernel up to 512 particles
 (no per-operation dispatch: the 100- and 300-particle rows), the online step at every size;
 above 512 the scan is XLA's ordinary program (resampling from offspring counts, no search),
 whose per-particle arithmetic sets the pace, so the ratio falls as the cloud grows: measured
 at 1000 particles by ablation in one process, ~38 µs of a ~95 µs step are model 2's `h` (its
-6-step Newton solve ~16 µs, the trigonometry ~13 µs), ~20 µs the random draws (threefry bits
+spring inverse ~13 µs, the trigonometry ~13 µs), ~20 µs the random draws (threefry bits
 ~13 µs, the Box-Muller transform ~8 µs) and ~20 µs the resampling (every step here: the
 bootstrap cloud's ESS falls below N/2 at each sample).
 """
