@@ -8,7 +8,7 @@ Why this exists.  XLA:CPU fuses elementwise producers into their consumers and e
 as one loop over the elements of its *output*; every output element evaluates the expressions
 it needs from scratch.  When a function of a state returns several components (``h(x)``
 returns 4 measurements, its Jacobian 4 x nx entries) that share expensive pieces (the
-sines and cosines of the arm angles, a Newton solve), the shared pieces are evaluated once per
+sines and cosines of the arm angles, the spring inverse), the shared pieces are evaluated once per
 output *component*, not once per state.  Batched over 1000 particles or Monte Carlo runs this
 dominates: measured on model 2's ``h``, the trigonometry ran 4x per particle, in its noise
 Jacobian 8x.  XLA's ``optimization_barrier`` does not stop it on CPU (the barrier is removed

@@ -6,6 +6,8 @@ implementation passes for any key, while a biased weight, a missing term in the 
 weight or a wrong likelihood recursion moves the estimates by many standard errors.
 """
 
+import importlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,6 +26,8 @@ from jaxfusion.filters.particle import (
     pf_init,
     pf_step,
 )
+
+P = importlib.import_module("jaxfusion.filters.particle")  # the module (private helpers)
 
 F = np.array([[1.0, 0.1], [-0.2, 0.9]])
 H = np.array([[1.0, 0.5]])
@@ -306,9 +310,6 @@ def test_ordinary_forms_are_chosen_where_the_scan_is_not_one_kernel(monkeypatch)
     # The scan compiles as one kernel up to _ONE_KERNEL_MAX_PARTICLES, where a scatter or a
     # matrix product would prevent that: the count-form resampling and the covariance as a
     # product only above; pf_step follows the scan at each size.
-    import importlib
-
-    P = importlib.import_module("jaxfusion.filters.particle")
     seen, moments = [], []
     ancestors, weighted_moments = P.ancestors_normalised, P._weighted_moments
 
@@ -334,9 +335,6 @@ def test_ordinary_forms_are_chosen_where_the_scan_is_not_one_kernel(monkeypatch)
 @pytest.mark.parametrize("n", [1, 7, 31, 32, 33, 1000, 1001, 1367])
 def test_sum_over_particles_equals_numpy(n):
     # _sum_rows folds blocks of rows, then sums the rest in blocks: every remainder case
-    import importlib
-
-    P = importlib.import_module("jaxfusion.filters.particle")
     rng = np.random.default_rng(n)
     for m in (1, 6, 21):
         a = rng.standard_normal((n, m))
@@ -348,9 +346,6 @@ def test_sum_over_particles_equals_numpy(n):
 def test_weighted_moments_against_numpy(by_product):
     # A narrow cloud far from the origin (as a particle cloud of arm angles): the two-pass
     # form keeps the covariance accurate where sum W x x^T - mean mean^T would cancel.
-    import importlib
-
-    P = importlib.import_module("jaxfusion.filters.particle")
     rng = np.random.default_rng(3)
     x = 0.5 + 1e-3 * rng.standard_normal((1000, 6)) @ rng.standard_normal((6, 6))
     W = rng.random(1000) ** 4
@@ -363,9 +358,6 @@ def test_weighted_moments_against_numpy(by_product):
 
 
 def test_online_steps_equal_scan_above_the_one_kernel_size():
-    import importlib
-
-    P = importlib.import_module("jaxfusion.filters.particle")
     n = P._ONE_KERNEL_MAX_PARTICLES["bootstrap"] + 1  # the ordinary program, count resampling
     r = particle_filter(MODEL, YS, None, jax.random.key(4), n, proposal="bootstrap")
     st = pf_init(MODEL, jax.random.key(4), n)

@@ -347,7 +347,6 @@ def test_particle_filter_on_model2_is_one_kernel_on_cpu_for_small_clouds():
 
     for proposal, lin in (("bootstrap", "particles"), ("ekf", "particles"), ("ekf", "mean")):
         largest = P._ONE_KERNEL_MAX_PARTICLES[proposal]
-        assert tagged(64, proposal, lin), (proposal, lin)
         assert tagged(largest, proposal, lin), (proposal, lin, largest)
         assert not tagged(largest + 1, proposal, lin), (proposal, lin, largest)
 

@@ -144,7 +144,7 @@ def test_spring_inverse():
     torque = jax.vmap(lambda d: R.spring(DEFAULT, d))(delta)
     back = jax.vmap(lambda t: R.spring_inverse(DEFAULT, t))(torque)
     np.testing.assert_allclose(back, delta, rtol=1e-12, atol=1e-15)
-    # 5x the working range, where the cubic term is ~2x the linear one: still ~1e-11
+    # 5x the working range, where the cubic term is 2.5x the linear one: still ~1e-11
     # (the six Newton steps used before left 3e-7 here)
     delta = jnp.linspace(-1e-2, 1e-2, 41)[:, None] * jnp.ones(2)
     torque = jax.vmap(lambda d: R.spring(DEFAULT, d))(delta)
