@@ -366,7 +366,7 @@ difference in fixed per-step overhead.  Our bootstrap scan is one kernel up to 5
 above 512 the scan is XLA's ordinary program (resampling from offspring counts, no search),
 whose per-particle arithmetic sets the pace, so the ratio falls as the cloud grows: measured
 at 1000 particles by ablation in one process, ~38 µs of a ~95 µs step are model 2's `h` (its
-spring inverse ~13 µs, the trigonometry ~13 µs), ~20 µs the random draws (threefry bits
+spring inverse ~15 µs, the trigonometry ~13 µs), ~20 µs the random draws (threefry bits
 ~13 µs, the Box-Muller transform ~8 µs) and ~20 µs the resampling (every step here: the
 bootstrap cloud's ESS falls below N/2 at each sample).
 """
