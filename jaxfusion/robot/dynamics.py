@@ -211,7 +211,7 @@ def mass_matrix_inverse(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[
 def _inverse2(M: Float[Array, "2 2"]) -> Float[Array, "2 2"]:
     """Inverse of a nonsingular 2x2 matrix: adjugate over determinant."""
     det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
-    return jnp.array([[M[1, 1], -M[0, 1]], [-M[1, 0], M[0, 0]]]) / det
+    return _mat2(M[1, 1], -M[0, 1], -M[1, 0], M[0, 0]) / det
 
 
 # ---------------------------------------------------------------------------------------
