@@ -387,6 +387,55 @@ def batch_specialised(unbatched, batched):
     return fn
 
 
+def one_at_a_time(fn):
+    """``fn`` (pytrees of arrays in and out) that, under ``vmap`` on a CPU, runs once per batch
+    element — ``lax.map``, a loop whose body is the unbatched program — instead of as one
+    batched program; on other platforms ``vmap`` batches it as usual.  Same values up to
+    rounding (the unbatched program may sum in another order), derivatives those of ``fn``.
+
+    For computations already wide on one instance, where batching only adds a dimension that
+    XLA:CPU handles worse (gathers, scatters and reductions with batch dimensions) and takes
+    the unbatched program's one-kernel form (:func:`one_kernel`) away: measured, the particle
+    filter on model 2 under ``vmap`` over 16 keys, µs per run-step, batched -> one at a time,
+    bootstrap 100 particles 15.6 -> 9.8, 1000: 147 -> 103; EKF proposal at every particle,
+    1000: 395 -> 236 (at 10 particles, 64 keys, 3.5 -> 3.1).
+    """
+
+    @jax.custom_batching.custom_vmap
+    def by_instance(*xs):
+        return fn(*xs)
+
+    @by_instance.def_vmap
+    def _rule(axis_size, in_batched, *xs):
+        leaves, tree = jax.tree_util.tree_flatten(xs)
+        flags = jax.tree_util.tree_leaves(in_batched)
+        batched = [x for x, b in zip(leaves, flags, strict=True) if b]
+
+        def call(batch_leaves):
+            it = iter(batch_leaves)
+            full = [next(it) if b else x for x, b in zip(leaves, flags, strict=True)]
+            return fn(*jax.tree_util.tree_unflatten(tree, full))
+
+        def looped(*batch_leaves):
+            return jax.lax.map(call, list(batch_leaves))
+
+        def vmapped(*batch_leaves):
+            return jax.vmap(lambda *b: call(list(b)))(*batch_leaves)
+
+        out = jax.lax.platform_dependent(*batched, cpu=looped, default=vmapped)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    @jax.custom_jvp
+    def wrapped(*xs):
+        return by_instance(*xs)
+
+    @wrapped.defjvp
+    def _jvp(primals, tangents):
+        return jax.jvp(fn, primals, tangents)
+
+    return wrapped
+
+
 # ---------------------------------------------------------------------------------------
 # one_kernel
 # ---------------------------------------------------------------------------------------

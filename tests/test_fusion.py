@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxfusion import _fusion as F
-from jaxfusion._fusion import batch_specialised, materialise, one_kernel, sincos
+from jaxfusion._fusion import batch_specialised, materialise, one_at_a_time, one_kernel, sincos
 
 
 def test_sincos_values_and_derivatives_equal_sin_cos():
@@ -312,3 +312,38 @@ def test_batch_specialised_runs_each_implementation_where_it_should():
     # derivatives are the batched implementation's (equal here: the offsets are constants)
     np.testing.assert_allclose(jax.grad(lambda a: fn(x, a)[0].sum())(a), x.sum())
     np.testing.assert_allclose(jax.jacfwd(lambda x: fn(x, a)[0])(x), 2 * np.eye(3))
+
+
+def test_one_at_a_time_loops_over_the_batch_with_the_same_values():
+    def fn(tree, a):  # pytrees in and out, a closed-over constant
+        x, extra = tree["x"], tree["extra"]
+        return {"y": jnp.sin(x) * a + jnp.sum(extra), "z": (x * a).sum()}
+
+    wrapped = one_at_a_time(fn)
+    xs = jnp.linspace(-1.0, 2.0, 12).reshape(3, 4)
+    extra = jnp.arange(2.0)
+    a = jnp.asarray(1.5)
+    tree = {"x": xs, "extra": extra}
+    want = jax.vmap(fn, in_axes=({"x": 0, "extra": None}, None))(tree, a)
+    got = jax.vmap(wrapped, in_axes=({"x": 0, "extra": None}, None))(tree, a)
+    for k in want:
+        np.testing.assert_allclose(got[k], want[k], rtol=1e-14)
+    # one instance: fn itself; a batched scalar argument; nested vmap
+    np.testing.assert_allclose(wrapped({"x": xs[0], "extra": extra}, a)["z"], want["z"][0])
+    got = jax.vmap(wrapped, in_axes=(None, 0))({"x": xs[0], "extra": extra}, jnp.arange(3.0))
+    np.testing.assert_allclose(got["z"], xs[0].sum() * jnp.arange(3.0), rtol=1e-14)
+    nested = jax.vmap(jax.vmap(wrapped, in_axes=({"x": 0, "extra": None}, None)), in_axes=(0, None))
+    tree2 = {"x": jnp.stack([xs, 2 * xs]), "extra": jnp.stack([extra, extra])}
+    got = nested(tree2, a)
+    np.testing.assert_allclose(got["y"][1], jnp.sin(2 * xs) * a + 1.0, rtol=1e-14)
+    # derivatives (forward and reverse, also under vmap) are fn's
+    g = jax.grad(lambda a: wrapped({"x": xs[0], "extra": extra}, a)["z"])(a)
+    np.testing.assert_allclose(g, xs[0].sum(), rtol=1e-14)
+    gb = jax.vmap(jax.grad(lambda x: wrapped({"x": x, "extra": extra}, a)["y"].sum()))(xs)
+    np.testing.assert_allclose(gb, jnp.cos(xs) * a, rtol=1e-14)
+    # on CPU the batch is a loop (lax.map) over the unbatched program; plain vmap has none
+    text = jax.jit(jax.vmap(wrapped, in_axes=({"x": 0, "extra": None}, None))).lower(tree, a)
+    plain = jax.jit(jax.vmap(fn, in_axes=({"x": 0, "extra": None}, None))).lower(tree, a)
+    if jax.default_backend() == "cpu":
+        assert "stablehlo.while" in text.as_text()
+    assert "stablehlo.while" not in plain.as_text()

@@ -415,10 +415,12 @@ def test_same_key_same_result_jit_and_vmap(runs):
         np.testing.assert_array_equal(x, y)
     assert not np.allclose(a.means, c.means)
     assert isinstance(a, ParticleFilterResult)
-    # vmap over keys (the fixture) equals the single-key runs
+    # vmap over keys (the fixture) equals the single-key runs: on CPU exactly, since there a
+    # batch runs one key at a time through the same program (_fusion.one_at_a_time)
     v = runs[("ekf", 100)]
-    np.testing.assert_allclose(v.means[0], a.means, atol=1e-12)
-    np.testing.assert_allclose(v.means[1], c.means, atol=1e-12)
+    tol = 0.0 if jax.default_backend() == "cpu" else 1e-12
+    np.testing.assert_allclose(v.means[0], a.means, rtol=0, atol=tol)
+    np.testing.assert_allclose(v.means[1], c.means, rtol=0, atol=tol)
     np.testing.assert_allclose(v.log_likelihood[:2], [a.log_likelihood, c.log_likelihood])
     # and under an outer jit
     j = jax.jit(run)(KEYS[0])
@@ -438,6 +440,21 @@ def test_online_steps_equal_scan():
     np.testing.assert_allclose(np.array(ess), r.ess, atol=1e-9)
     np.testing.assert_allclose(st.log_likelihood, r.log_likelihood, atol=1e-10)
     assert int(st.step) == N_STEPS
+
+
+def test_online_steps_under_vmap_equal_the_vmapped_filter():
+    keys, k = KEYS[:2], 4
+    r = jax.vmap(lambda key: particle_filter(MODEL, YS[:k], None, key, 64, proposal="bootstrap"))(
+        keys
+    )
+    st = jax.vmap(lambda key: pf_init(MODEL, key, 64))(keys)
+    step = jax.jit(jax.vmap(lambda s, y: pf_step(MODEL, s, y, proposal="bootstrap"), (0, None)))
+    means = []
+    for y in YS[:k]:
+        st, m, _ = step(st, y)
+        means.append(m)
+    np.testing.assert_allclose(np.stack(means, axis=1), r.means, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(st.log_likelihood, r.log_likelihood, rtol=1e-12)
 
 
 @pytest.mark.parametrize("thr", [0.0, 1.0])

@@ -118,6 +118,7 @@ from .._fusion import (
     _YNN_MIN_ELEMENTS,
     columns_times_rows,
     log_many,
+    one_at_a_time,
     one_kernel,
     sincos,
     small_matmul,
@@ -814,33 +815,41 @@ def _pf_jit(model, ys, us, key, num_particles, proposal, resampling, ess_thresho
     N = ys.shape[0]
     u0 = jnp.zeros((0,), dtype) if us is None else us[0]
     _check_output_shapes(model, model.m0, u0)
-    factors = _factors(model)
     kernel = _scan_is_one_kernel(num_particles, proposal)
 
-    def step(state, inputs):
-        y, u = inputs
-        if u is None:
-            u = jnp.zeros((0,), dtype)
-        return _step(
-            model,
-            factors,
-            state,
-            y,
-            u,
-            proposal,
-            resampling,
-            ess_threshold,
-            linearise_at,
-            ordinary=not kernel,
-        )
+    def result(params, ys, us, key):
+        model = eqx.combine(params, static)
+        factors = _factors(model)
 
-    def run(state, ys, us):
-        return jax.lax.scan(step, state, (ys, us), length=N)
+        def step(state, inputs):
+            y, u = inputs
+            if u is None:
+                u = jnp.zeros((0,), dtype)
+            return _step(
+                model,
+                factors,
+                state,
+                y,
+                u,
+                proposal,
+                resampling,
+                ess_threshold,
+                linearise_at,
+                ordinary=not kernel,
+            )
 
-    if kernel:
-        run = one_kernel(run)  # on CPU, where XLA can compile it so (jaxfusion._fusion)
-    final, (means, covs, ess, res) = run(_init(model, key, num_particles), ys, us)
-    return ParticleFilterResult(means, covs, ess, final.log_likelihood, res)
+        def run(state, ys, us):
+            return jax.lax.scan(step, state, (ys, us), length=N)
+
+        if kernel:
+            run = one_kernel(run)  # on CPU, where XLA can compile it so (jaxfusion._fusion)
+        final, (means, covs, ess, res) = run(_init(model, key, num_particles), ys, us)
+        return ParticleFilterResult(means, covs, ess, final.log_likelihood, res)
+
+    # Under vmap (over keys, records, models) one run at a time on CPU: the cloud is already
+    # wide, and the batched program measured 1.5-2x slower per run (jaxfusion._fusion).
+    params, static = eqx.partition(model, eqx.is_array)
+    return one_at_a_time(result)(params, ys, us, key)
 
 
 # ---------------------------------------------------------------------------------------
@@ -885,7 +894,11 @@ def particle_filter(
             malformed ``key``, and the shape/value errors of :func:`~jaxfusion.filters.ekf`
             for ``model``, ``ys``, ``us``.
 
-    Jitted internally; works under ``jit`` and ``vmap`` (e.g. over keys).  Cost per step is
+    Jitted internally; works under ``jit`` and ``vmap`` (over keys, records, models).  Under
+    ``vmap`` on a CPU the runs go one at a time through the single-run program
+    (:func:`~jaxfusion._fusion.one_at_a_time`: the cloud is already wide, and the batched
+    program measured 1.5-2x slower per run), so each run of a batch equals the single call with
+    its key; elsewhere (GPU) ``vmap`` batches.  Cost per step is
     ``O(n)`` model evaluations (plus an ``O(n log n)`` resampling); the EKF proposal with
     ``linearise_at="particles"`` adds ``nw`` tangents of ``h`` and small factorisations per
     particle.
@@ -978,20 +991,27 @@ def _pf_step_jit(model, state, y, u, proposal, resampling, ess_threshold, linear
         ess=jnp.asarray(state.ess, dtype),
         step=jnp.asarray(state.step, jnp.int32),
     )
-    new, (mean, cov, _, _) = _step(
-        model,
-        _factors(model),
-        state,
-        y.astype(dtype),
-        u,
-        proposal,
-        resampling,
-        ess_threshold,
-        linearise_at,
-        # as the scan at this size (_pf_jit), so that stepping reproduces it
-        ordinary=not _scan_is_one_kernel(state.particles.shape[0], proposal),
-    )
-    return new, mean, cov
+    # as the scan at this size (_pf_jit), so that stepping reproduces it
+    ordinary = not _scan_is_one_kernel(state.particles.shape[0], proposal)
+
+    def one(params, state, y, u):
+        model = eqx.combine(params, static)
+        new, (mean, cov, _, _) = _step(
+            model,
+            _factors(model),
+            state,
+            y,
+            u,
+            proposal,
+            resampling,
+            ess_threshold,
+            linearise_at,
+            ordinary=ordinary,
+        )
+        return new, mean, cov
+
+    params, static = eqx.partition(model, eqx.is_array)
+    return one_at_a_time(one)(params, state, y.astype(dtype), u)  # as in _pf_jit
 
 
 # ---------------------------------------------------------------------------------------
