@@ -1,8 +1,8 @@
 r"""Control over how XLA:CPU compiles the filters: :func:`materialise`, :func:`sincos`,
-:func:`small_matmul`, :func:`batch_specialised` and :func:`one_kernel` (used by the filters
-and by the models' functions, hence here, below both).  :func:`sincos` also replaces
-XLA:CPU's scalar float64 sine and cosine by a vectorised polynomial where there are many
-angles (the note above it).
+:func:`small_matmul`, :func:`batch_specialised`, :func:`one_at_a_time` and :func:`one_kernel`
+(used by the filters and by the models' functions, hence here, below both).  :func:`sincos`
+also replaces XLA:CPU's scalar float64 sine and cosine by a vectorised polynomial where there
+are many angles (the note above it).
 
 Why this exists.  XLA:CPU fuses elementwise producers into their consumers and emits a fusion
 as one loop over the elements of its *output*; every output element evaluates the expressions
@@ -50,7 +50,15 @@ from jax._src.interpreters import partial_eval as pe  # dce_jaxpr: no public equ
 from jax.interpreters import batching, mlir
 from jaxlib.mlir import ir
 
-__all__ = ["batch_specialised", "log_many", "materialise", "one_kernel", "sincos", "small_matmul"]
+__all__ = [
+    "batch_specialised",
+    "log_many",
+    "materialise",
+    "one_at_a_time",
+    "one_kernel",
+    "sincos",
+    "small_matmul",
+]
 
 
 def _through_conditional(x, key):
