@@ -361,12 +361,11 @@ record; "ours × faster" is given against both of our bootstrap rows.  {" ".join
 `particles` vectorises over the particles with NumPy, so both filters spend most of a step in
 the same vectorised arithmetic (model 2's `h`: trigonometry and a 4-step Halley solve per
 particle); the ratio is bounded by how much faster XLA runs that than NumPy, plus the
-difference in fixed per-step overhead.  Our bootstrap scan is one kernel up to 512 particles
-(no per-operation dispatch: the 100- and 300-particle rows), the online step at every size;
-above 512 the scan is XLA's ordinary program (resampling from offspring counts, no search),
-whose per-particle arithmetic sets the pace, so the ratio falls as the cloud grows: measured
-at 1000 particles by ablation in one process, ~38 µs of a ~95 µs step are model 2's `h` (its
-spring inverse ~15 µs, the trigonometry ~13 µs), ~20 µs the random draws (threefry bits
+difference in fixed per-step overhead.  Our bootstrap scan is one kernel up to 1024 particles
+(no per-operation dispatch: every row here), the online step at every size; past the
+fixed cost the per-particle arithmetic sets the pace, so the ratio falls as the cloud grows:
+measured at 1000 particles by ablation in one process, ~38 µs of a ~95 µs step are model
+2's `h` (its spring inverse ~15 µs, the trigonometry ~13 µs), ~20 µs the random draws (threefry bits
 ~13 µs, the Box-Muller transform ~8 µs) and ~20 µs the resampling (every step here: the
 bootstrap cloud's ESS falls below N/2 at each sample).
 """

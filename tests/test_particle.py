@@ -323,7 +323,7 @@ def test_ordinary_forms_are_chosen_where_the_scan_is_not_one_kernel(monkeypatch)
 
     monkeypatch.setattr(P, "ancestors_normalised", spy)
     monkeypatch.setattr(P, "_weighted_moments", spy_moments)
-    small = P._ONE_KERNEL_MAX_PARTICLES["bootstrap"]
+    small = P._ONE_KERNEL_MAX_PARTICLES
     for n in (small, small + 1):
         particle_filter(MODEL, YS[:3], None, jax.random.key(0), n, proposal="bootstrap")
         pf_step(MODEL, pf_init(MODEL, jax.random.key(0), n), YS[0], proposal="bootstrap")
@@ -358,7 +358,7 @@ def test_weighted_moments_against_numpy(by_product):
 
 
 def test_online_steps_equal_scan_above_the_one_kernel_size():
-    n = P._ONE_KERNEL_MAX_PARTICLES["bootstrap"] + 1  # the ordinary program, count resampling
+    n = P._ONE_KERNEL_MAX_PARTICLES + 1  # the ordinary program, count resampling
     r = particle_filter(MODEL, YS, None, jax.random.key(4), n, proposal="bootstrap")
     st = pf_init(MODEL, jax.random.key(4), n)
     means = []

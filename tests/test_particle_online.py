@@ -328,7 +328,7 @@ def _tagged_text(text: str) -> bool:
 
 
 def test_particle_filter_on_model2_is_one_kernel_on_cpu_for_small_clouds():
-    """Every proposal's scan compiles as one kernel up to its ``_ONE_KERNEL_MAX_PARTICLES``
+    """Every proposal's scan compiles as one kernel up to ``_ONE_KERNEL_MAX_PARTICLES``
     particles (no LAPACK, dot, scatter or large reduction left in the step: a regression costs
     up to ~1.5x in speed, not correctness), not above; the online step at 1000 particles too."""
     if jax.default_backend() != "cpu":
@@ -346,7 +346,7 @@ def test_particle_filter_on_model2_is_one_kernel_on_cpu_for_small_clouds():
         return _tagged_text(jax.jit(fn).lower(ys, us).as_text())
 
     for proposal, lin in (("bootstrap", "particles"), ("ekf", "particles"), ("ekf", "mean")):
-        largest = P._ONE_KERNEL_MAX_PARTICLES[proposal]
+        largest = P._ONE_KERNEL_MAX_PARTICLES
         assert tagged(largest, proposal, lin), (proposal, lin, largest)
         assert not tagged(largest + 1, proposal, lin), (proposal, lin, largest)
 

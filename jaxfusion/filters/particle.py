@@ -787,25 +787,26 @@ def _init(model: NonlinearGaussianSSM, key, n: int) -> ParticleFilterState:
     )
 
 
-# Up to this many particles (per proposal) the whole scan is compiled as one kernel on CPU
-# (``one_kernel``: no per-operation dispatch in the loop); above, XLA's ordinary program, whose
-# loop emitters vectorise large loops better.  Measured on model 2 (400 samples, float64, one
-# core, A/B in one process), µs per step, ordinary -> one kernel, means only / full result:
-# bootstrap at 300 particles 37.1 -> 32.7 / 42.5 -> 32.5, 500: 54.4 -> 51.3 / 63.1 -> 51.1,
-# 700: 70.6 -> 73.4 / 82.9 -> 73.6, 1000: 97.3 -> 109.2 / 112.4 -> 109.1; EKF proposal at the
-# mean, 1000: 140.8 -> 107.3 / 157.2 -> 107.3; at the particles, 1000: 261.9 -> 269.3 /
-# 279.0 -> 270.8; at 1500 particles the ordinary program is faster for every proposal (and
-# above 1024 some reduction exceeds what the one-kernel emitter compiles).  The online step
-# (``pf_online``) is one kernel at every size: it measured faster throughout (1000 particles,
-# bootstrap 225 -> 171 µs per call).
-_ONE_KERNEL_MAX_PARTICLES = {"bootstrap": 512, "ekf": 1024}
+# Up to this many particles the whole scan is compiled as one kernel on CPU (``one_kernel``:
+# no per-operation dispatch in the loop); above, XLA's ordinary program, whose loop emitters
+# vectorise large loops better.  Measured on model 2 (400 samples, float64, one core, A/B in
+# one process), µs per step, ordinary -> one kernel, the full result (means only, where the
+# ordinary program drops the covariances but a kernel cannot): bootstrap at 300 particles
+# 42.5 -> 32.5 (37.1 -> 32.7), 500: 63.1 -> 51.1 (54.4 -> 51.3), 700: 76.0 -> 63.1 (64.4 ->
+# 63.8), 1000: 104.2 -> 91.3 (88.3 -> 90.1); EKF proposal at the mean, 1000: 157.2 -> 107.3
+# (140.8 -> 107.3); at the particles, 1000: 279.0 -> 270.8 (261.9 -> 269.3).  At 1500
+# particles the ordinary program is faster for every proposal, and above 1024 some reduction
+# exceeds what the one-kernel emitter compiles.  The online step (``pf_online``) is one kernel
+# at every size: it measured faster throughout (1000 particles, bootstrap 225 -> 171 µs per
+# call).
+_ONE_KERNEL_MAX_PARTICLES = 1024
 
 
-def _scan_is_one_kernel(num_particles: int, proposal: str) -> bool:
-    """Whether ``particle_filter``'s scan compiles as one kernel at this size and proposal
-    (above it, the ordinary program, where resampling goes by offspring counts and the
-    covariance is a matrix product; ``pf_step`` follows it)."""
-    return num_particles <= _ONE_KERNEL_MAX_PARTICLES[proposal]
+def _scan_is_one_kernel(num_particles: int) -> bool:
+    """Whether ``particle_filter``'s scan compiles as one kernel at this size (above it, the
+    ordinary program, where resampling goes by offspring counts and the covariance is a matrix
+    product; ``pf_step`` follows it)."""
+    return num_particles <= _ONE_KERNEL_MAX_PARTICLES
 
 
 @eqx.filter_jit
@@ -815,7 +816,7 @@ def _pf_jit(model, ys, us, key, num_particles, proposal, resampling, ess_thresho
     N = ys.shape[0]
     u0 = jnp.zeros((0,), dtype) if us is None else us[0]
     _check_output_shapes(model, model.m0, u0)
-    kernel = _scan_is_one_kernel(num_particles, proposal)
+    kernel = _scan_is_one_kernel(num_particles)
 
     def result(params, ys, us, key):
         model = eqx.combine(params, static)
@@ -992,7 +993,7 @@ def _pf_step_jit(model, state, y, u, proposal, resampling, ess_threshold, linear
         step=jnp.asarray(state.step, jnp.int32),
     )
     # as the scan at this size (_pf_jit), so that stepping reproduces it
-    ordinary = not _scan_is_one_kernel(state.particles.shape[0], proposal)
+    ordinary = not _scan_is_one_kernel(state.particles.shape[0])
 
     def one(params, state, y, u):
         model = eqx.combine(params, static)
