@@ -405,8 +405,8 @@ def one_at_a_time(fn):
     XLA:CPU handles worse (gathers, scatters and reductions with batch dimensions) and takes
     the unbatched program's one-kernel form (:func:`one_kernel`) away: measured, the particle
     filter on model 2 under ``vmap`` over 16 keys, µs per run-step, batched -> one at a time,
-    bootstrap 100 particles 15.6 -> 9.8, 1000: 147 -> 103; EKF proposal at every particle,
-    1000: 395 -> 236 (at 10 particles, 64 keys, 3.5 -> 3.1).
+    bootstrap 100 particles 15.8 -> 9.7, 1000: 161 -> 92; EKF proposal at every particle,
+    1000: 388 -> 240 (``benchmarks/pf_vmap.py``; at 10 particles, 64 keys, 3.5 -> 3.1).
     """
 
     @jax.custom_batching.custom_vmap
