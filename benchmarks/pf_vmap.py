@@ -67,38 +67,23 @@ def main(argv=None) -> None:
     def filt(n, kw):
         return lambda k: jf.particle_filter(model, ys, us, k, n, **kw)
 
-    jobs = []  # (row, compiled, argument, runs in one call)
+    def once_per_key(compiled):
+        return lambda ks: [compiled(k) for k in ks]
+
+    jobs = []  # (row, call of the keys)
+    singles = {}  # (n, proposal) -> the single runs' means, key by key
     for n in args.sizes:
         for label, kw in PROPOSALS.items():
             base = {"proposal": label, "particles": n, "keys": args.keys}
             single = jax.jit(filt(n, kw)).lower(keys[0]).compile()
             mapped = jax.jit(jax.vmap(filt(n, kw))).lower(keys).compile()
-            ref = [single(k) for k in keys]
-            got = mapped(keys)
-            equal = all(
-                np.array_equal(np.asarray(got.means[i]), np.asarray(r.means))
-                for i, r in enumerate(ref)
-            )
-            jobs.append(
-                (
-                    {
-                        **base,
-                        "program": "vmap: one run at a time (library)",
-                        "equals_single": equal,
-                    },
-                    mapped,
-                    keys,
-                    args.keys,
-                )
-            )
-            jobs.append(
-                (
-                    {**base, "program": "single run, once per key (reference)"},
-                    single,
-                    keys,
-                    args.keys,
-                )
-            )
+            singles[n, label] = [np.asarray(single(k).means) for k in keys]
+            got = np.asarray(mapped(keys).means)
+            equal = all(np.array_equal(g, m) for g, m in zip(got, singles[n, label], strict=True))
+            program = "vmap: one run at a time (library)"
+            jobs.append(({**base, "program": program, "equals_single": equal}, mapped))
+            program = "single run, once per key (reference)"
+            jobs.append(({**base, "program": program}, once_per_key(single)))
     # the peer: plain vmap's batched program of the same filter (one_at_a_time switched off)
     original = _particle.one_at_a_time
     _particle.one_at_a_time = lambda fn: fn
@@ -107,58 +92,34 @@ def main(argv=None) -> None:
         for n in args.sizes:
             for label, kw in PROPOSALS.items():
                 batched = jax.jit(jax.vmap(filt(n, kw))).lower(keys).compile()
-                ref = [jf.particle_filter(model, ys, us, k, n, **kw) for k in keys[:1]]
-                jobs.append(
-                    (
-                        {
-                            "proposal": label,
-                            "particles": n,
-                            "keys": args.keys,
-                            "program": "vmap: batched program (peer)",
-                            "max_abs_diff_means": float(
-                                jnp.max(jnp.abs(batched(keys).means[0] - ref[0].means))
-                            ),
-                        },
-                        batched,
-                        keys,
-                        args.keys,
-                    )
-                )
+                diff = np.max(np.abs(np.asarray(batched(keys).means) - singles[n, label]))
+                row = {"proposal": label, "particles": n, "keys": args.keys}
+                row.update(program="vmap: batched program (peer)", max_abs_diff_means=float(diff))
+                jobs.append((row, batched))
     finally:
         _particle.one_at_a_time = original
         jax.clear_caches()
 
-    def measure(compiled, arg, runs, single):
-        if single:  # once per key from Python, the batch's work
-
-            def call(ks):
-                return [compiled(k) for k in ks]
-        else:
-            call = compiled
-        t = time_runs(call, arg, repeats=3)
-        return 1e6 * t["cpu_min_s"] / (runs * args.samples)
-
     best = [None] * len(jobs)
     for r in range(args.rounds):
-        for i, (row, compiled, arg, runs) in enumerate(jobs):
-            us_step = measure(compiled, arg, runs, row["program"].startswith("single"))
+        for i, (row, call) in enumerate(jobs):
+            t = time_runs(call, keys, repeats=3)
+            us_step = 1e6 * t["cpu_min_s"] / (args.keys * args.samples)
             best[i] = us_step if best[i] is None else min(best[i], us_step)
             print(
                 f"round {r + 1}: {row['proposal']:32s} n={row['particles']:5d} "
                 f"{row['program']:40s} {us_step:8.1f} µs per run-step"
             )
-    rows = []
-    for (row, *_), t in zip(jobs, best, strict=True):
-        rows.append({**row, "cpu_us_per_run_step": t})
+    rows = [{**row, "cpu_us_per_run_step": t} for (row, _), t in zip(jobs, best, strict=True)]
+    peer = {
+        (r["proposal"], r["particles"]): r["cpu_us_per_run_step"]
+        for r in rows
+        if r["program"].startswith("vmap: batched")
+    }
     for row in rows:  # speed-up of the library's vmap over the batched program
         if row["program"].startswith("vmap: one"):
-            peer = next(
-                r
-                for r in rows
-                if r["program"].startswith("vmap: batched")
-                and (r["proposal"], r["particles"]) == (row["proposal"], row["particles"])
-            )
-            row["speedup_vs_batched"] = peer["cpu_us_per_run_step"] / row["cpu_us_per_run_step"]
+            batched_us = peer[row["proposal"], row["particles"]]
+            row["speedup_vs_batched"] = batched_us / row["cpu_us_per_run_step"]
     rows.sort(key=lambda r: (r["particles"], list(PROPOSALS).index(r["proposal"]), r["program"]))
 
     notes = f"""
@@ -171,7 +132,7 @@ program, one kernel at these sizes where the single run is); "batched program" i
 `vmap`'s batched program of the same filter (the peer; the library's behaviour before);
 "single run" calls the single-run program once per key from Python.  The vmapped runs equal
 the single calls key by key (column "= single"); the batched program differs in rounding
-("max |diff|", means of the first key).  On GPUs `vmap` still batches.
+("max |diff|" of the means, all keys).  On GPUs `vmap` still batches.
 """
     write_results(
         "pf_vmap",
