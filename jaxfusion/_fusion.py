@@ -384,15 +384,22 @@ def batch_specialised(unbatched, batched):
         out = jax.vmap(batched, in_axes=in_axes, axis_size=axis_size)(*xs)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
+    return _with_derivatives_of(by_instance, batched)
+
+
+def _with_derivatives_of(fn, reference):
+    """``fn``'s values with ``reference``'s derivatives (``jax.jvp``, hence also reverse mode):
+    a ``custom_vmap`` function alone has none."""
+
     @jax.custom_jvp
-    def fn(*xs):
-        return by_instance(*xs)
+    def wrapped(*xs):
+        return fn(*xs)
 
-    @fn.defjvp
+    @wrapped.defjvp
     def _jvp(primals, tangents):
-        return jax.jvp(batched, primals, tangents)
+        return jax.jvp(reference, primals, tangents)
 
-    return fn
+    return wrapped
 
 
 def one_at_a_time(fn):
@@ -405,8 +412,8 @@ def one_at_a_time(fn):
     XLA:CPU handles worse (gathers, scatters and reductions with batch dimensions) and takes
     the unbatched program's one-kernel form (:func:`one_kernel`) away: measured, the particle
     filter on model 2 under ``vmap`` over 16 keys, µs per run-step, batched -> one at a time,
-    bootstrap 100 particles 15.8 -> 9.7, 1000: 161 -> 92; EKF proposal at every particle,
-    1000: 388 -> 240 (``benchmarks/pf_vmap.py``; at 10 particles, 64 keys, 3.5 -> 3.1).
+    bootstrap 100 particles 16.1 -> 9.8, 1000: 157 -> 92; EKF proposal at every particle,
+    1000: 373 -> 243 (``benchmarks/pf_vmap.py``; at 10 particles, 64 keys, 3.5 -> 3.1).
     """
 
     @jax.custom_batching.custom_vmap
@@ -433,15 +440,7 @@ def one_at_a_time(fn):
         out = jax.lax.platform_dependent(*batched, cpu=looped, default=vmapped)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
-    @jax.custom_jvp
-    def wrapped(*xs):
-        return by_instance(*xs)
-
-    @wrapped.defjvp
-    def _jvp(primals, tangents):
-        return jax.jvp(fn, primals, tangents)
-
-    return wrapped
+    return _with_derivatives_of(by_instance, fn)
 
 
 # ---------------------------------------------------------------------------------------
