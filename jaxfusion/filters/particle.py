@@ -809,6 +809,14 @@ def _scan_is_one_kernel(num_particles: int) -> bool:
     return num_particles <= _ONE_KERNEL_MAX_PARTICLES
 
 
+def _one_run_at_a_time(fn, model: NonlinearGaussianSSM, *args):
+    """``fn(model, *args)``; under ``vmap`` (over keys, records, models) one run at a time on
+    CPU (:func:`~jaxfusion._fusion.one_at_a_time`, the model's arrays explicit arguments): the
+    cloud is already wide, and the batched program measured 1.5-2x slower per run."""
+    params, static = eqx.partition(model, eqx.is_array)
+    return one_at_a_time(lambda params, *a: fn(eqx.combine(params, static), *a))(params, *args)
+
+
 @eqx.filter_jit
 def _pf_jit(model, ys, us, key, num_particles, proposal, resampling, ess_threshold, linearise_at):
     model = model.astype(_dtype(model))
@@ -818,8 +826,7 @@ def _pf_jit(model, ys, us, key, num_particles, proposal, resampling, ess_thresho
     _check_output_shapes(model, model.m0, u0)
     kernel = _scan_is_one_kernel(num_particles)
 
-    def result(params, ys, us, key):
-        model = eqx.combine(params, static)
+    def result(model, ys, us, key):
         factors = _factors(model)
 
         def step(state, inputs):
@@ -847,10 +854,7 @@ def _pf_jit(model, ys, us, key, num_particles, proposal, resampling, ess_thresho
         final, (means, covs, ess, res) = run(_init(model, key, num_particles), ys, us)
         return ParticleFilterResult(means, covs, ess, final.log_likelihood, res)
 
-    # Under vmap (over keys, records, models) one run at a time on CPU: the cloud is already
-    # wide, and the batched program measured 1.5-2x slower per run (jaxfusion._fusion).
-    params, static = eqx.partition(model, eqx.is_array)
-    return one_at_a_time(result)(params, ys, us, key)
+    return _one_run_at_a_time(result, model, ys, us, key)
 
 
 # ---------------------------------------------------------------------------------------
@@ -995,8 +999,7 @@ def _pf_step_jit(model, state, y, u, proposal, resampling, ess_threshold, linear
     # as the scan at this size (_pf_jit), so that stepping reproduces it
     ordinary = not _scan_is_one_kernel(state.particles.shape[0])
 
-    def one(params, state, y, u):
-        model = eqx.combine(params, static)
+    def one(model, state, y, u):
         new, (mean, cov, _, _) = _step(
             model,
             _factors(model),
@@ -1011,8 +1014,7 @@ def _pf_step_jit(model, state, y, u, proposal, resampling, ess_threshold, linear
         )
         return new, mean, cov
 
-    params, static = eqx.partition(model, eqx.is_array)
-    return one_at_a_time(one)(params, state, y.astype(dtype), u)  # as in _pf_jit
+    return _one_run_at_a_time(one, model, state, y.astype(dtype), u)
 
 
 # ---------------------------------------------------------------------------------------
