@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from jaxfusion.filters.linear_observer import (
+from jaxfusion.filters._linear_observer import (
     LinearObserver,
     default_poles,
     design_observer,

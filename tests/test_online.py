@@ -15,7 +15,7 @@ import jaxfusion.models as M
 import jaxfusion.robot as R
 from jaxfusion.filters import OnlineEKF, ekf, ekf_online
 from jaxfusion.filters._core import _mm
-from jaxfusion.robot.accelerometer import accelerometer_and_jacobians
+from jaxfusion.robot._accelerometer import accelerometer_and_jacobians
 from jaxfusion.robot.dynamics import arm_acceleration_and_jacobian, state_derivative_and_jacobian
 from jaxfusion.sim import Path, get_scenario, make_trajectory, simulate_jit
 

@@ -1,7 +1,7 @@
 r"""Stacks of small matrices: products and Cholesky solves of ``B`` tiny matrices at once.
 
 Used where a recursion's work does not depend on the recursion itself and can be taken out of
-the ``lax.scan`` (the smoother's gains in :mod:`jaxfusion.filters.eks`, EM's M-step): one
+the ``lax.scan`` (the smoother's gains in :func:`jaxfusion.filters.eks`, EM's M-step): one
 batched operation over all ``N`` samples instead of ``N`` sequential tiny ones.
 
 Arrays are batch-first, ``(B, m, n)``; a plain ``(m, n)`` matrix broadcasts against a stack.

@@ -1,7 +1,7 @@
 r"""Pure building blocks of the extended Kalman filter: one prediction, one measurement update.
 
-These are shared by the EKF (:mod:`jaxfusion.filters.ekf`), the extended RTS smoother
-(:mod:`jaxfusion.filters.eks`) and the particle filter's EKF proposal (which calls
+These are shared by the EKF (:func:`jaxfusion.filters.ekf`), the extended RTS smoother
+(:func:`jaxfusion.filters.eks`) and the particle filter's EKF proposal (which calls
 :func:`measurement_update` once per particle under ``vmap``).  They take plain arrays and
 callables, never a model, hold no state, and are safe under ``jit``, ``vmap`` and ``grad``.
 

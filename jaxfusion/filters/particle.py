@@ -133,7 +133,7 @@ from ._core import (
     value_and_jacobian,
 )
 from ._online import OnlineArgs, aot_compile
-from .ekf import _check_output_shapes, _dtype, _prepare
+from ._ekf import _check_output_shapes, _dtype, _prepare
 from .resampling import SCHEMES, ancestors_normalised, normalise_log_weights
 
 __all__ = [

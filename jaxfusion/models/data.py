@@ -16,7 +16,7 @@ from .._checks import as_array
 from .._types import Array, Float
 from ..robot.kinematics import tcp
 from ..robot.params import TwoLinkFlexible
-from .linear_acceleration_input import acceleration_input_signal, friction_compensated_torque
+from ._linear_acceleration_input import acceleration_input_signal, friction_compensated_torque
 
 MODEL_NAMES = ("nonlinear", "linear_dynamics", "acceleration_input", "linear_acceleration_input")
 

@@ -5,11 +5,11 @@
 """
 
 from . import sixaxis as sixaxis
-from .accelerometer import accelerometer as accelerometer
-from .accelerometer import (
+from ._accelerometer import accelerometer as accelerometer
+from ._accelerometer import (
     arm_acceleration_from_accelerometer as arm_acceleration_from_accelerometer,
 )
-from .accelerometer import sensor_rotation as sensor_rotation
+from ._accelerometer import sensor_rotation as sensor_rotation
 from .dynamics import arm_acceleration as arm_acceleration
 from .dynamics import coriolis as coriolis
 from .dynamics import damping as damping

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from .._checks import check_positive
 from .._types import Array, Float, PRNGKeyArray
-from ..robot.accelerometer import accelerometer
+from ..robot._accelerometer import accelerometer
 from ..robot.dynamics import arm_acceleration, state_derivative, static_state
 from ..robot.kinematics import tcp
 from ..ssm import rk4

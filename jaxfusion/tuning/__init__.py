@@ -4,11 +4,11 @@ All Q methods share one jitted EKF/EKS likelihood (:mod:`.likelihood`).
 """
 
 from .covariance import estimate_R as estimate_R
-from .em import EMResult as EMResult
-from .em import alt2 as alt2
-from .em import em as em
-from .em import em_batch as em_batch
-from .em import q_update as q_update
+from ._em import EMResult as EMResult
+from ._em import alt2 as alt2
+from ._em import em as em
+from ._em import em_batch as em_batch
+from ._em import q_update as q_update
 from .likelihood import negative_log_likelihood as negative_log_likelihood
 from .likelihood import output_error as output_error
 from .likelihood import with_Q as with_Q

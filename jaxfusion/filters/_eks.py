@@ -37,7 +37,7 @@ from .._types import Array, Float
 from ..ssm import NonlinearGaussianSSM, SmootherResult
 from . import _batched as bl
 from ._core import _mm, _solve_unrolled, _symmetrise, noise_cov
-from .ekf import _dtype, _forward, _prepare
+from ._ekf import _dtype, _forward, _prepare
 
 __all__ = ["eks"]
 

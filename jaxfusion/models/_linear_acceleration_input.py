@@ -30,12 +30,12 @@ import jax.numpy as jnp
 from .._checks import as_array, check_positive
 from .._fusion import small_matmul as mm
 from .._types import Array, Float
-from ..robot.accelerometer import arm_acceleration_from_accelerometer
+from ..robot._accelerometer import arm_acceleration_from_accelerometer
 from ..robot.dynamics import static_state
 from ..robot.params import TwoLinkFlexible
 from ..ssm import NonlinearGaussianSSM, zoh
 from . import _common as C
-from .linear_dynamics import _ConstantMap
+from ._linear_dynamics import _ConstantMap
 
 N_CORE = 8
 

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 
 from .._checks import as_array
-from ..robot.accelerometer import accelerometer, accelerometer_and_jacobians
+from ..robot._accelerometer import accelerometer, accelerometer_and_jacobians
 from ..robot.dynamics import (
     _matmul2,
     arm_acceleration,

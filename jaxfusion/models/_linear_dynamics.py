@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from .._checks import as_array
 from .._fusion import small_matmul as mm
 from .._types import Array
-from ..robot.accelerometer import accelerometer
+from ..robot._accelerometer import accelerometer
 from ..robot.dynamics import rigid_inverse_dynamics, spring_inverse
 from ..robot.params import TwoLinkFlexible
 from ..ssm import NonlinearGaussianSSM

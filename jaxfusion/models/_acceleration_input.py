@@ -23,12 +23,12 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from .._checks import as_array
-from ..robot.accelerometer import arm_acceleration_from_accelerometer
+from ..robot._accelerometer import arm_acceleration_from_accelerometer
 from ..robot.dynamics import motor_acceleration, static_state
 from ..robot.params import TwoLinkFlexible
 from ..ssm import NonlinearGaussianSSM
 from . import _common as C
-from .linear_dynamics import _ConstantMap
+from ._linear_dynamics import _ConstantMap
 
 N_CORE = 8
 
