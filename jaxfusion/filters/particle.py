@@ -132,8 +132,8 @@ from ._core import (
     measurement_update,
     value_and_jacobian,
 )
-from ._online import OnlineArgs, aot_compile
 from ._ekf import _check_output_shapes, _dtype, _prepare
+from ._online import OnlineArgs, aot_compile
 from .resampling import SCHEMES, ancestors_normalised, normalise_log_weights
 
 __all__ = [

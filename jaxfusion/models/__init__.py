@@ -6,17 +6,17 @@ All four put ``q_a`` first in the state, so :func:`tcp_from_states` serves every
 
 from . import discretisation as discretisation
 from ._acceleration_input import acceleration_input as acceleration_input
-from .data import MODEL_NAMES as MODEL_NAMES
-from .data import TCPOutput as TCPOutput
-from .data import model_data as model_data
-from .data import motor_angle_tcp as motor_angle_tcp
-from .data import tcp_from_states as tcp_from_states
 from ._linear_acceleration_input import acceleration_input_signal as acceleration_input_signal
 from ._linear_acceleration_input import continuous_matrices as continuous_matrices
 from ._linear_acceleration_input import linear_acceleration_input as linear_acceleration_input
 from ._linear_dynamics import linear_dynamics as linear_dynamics
 from ._linear_dynamics import triple_integrator as triple_integrator
 from ._nonlinear import nonlinear as nonlinear
+from .data import MODEL_NAMES as MODEL_NAMES
+from .data import TCPOutput as TCPOutput
+from .data import model_data as model_data
+from .data import motor_angle_tcp as motor_angle_tcp
+from .data import tcp_from_states as tcp_from_states
 
 BUILDERS = {
     "nonlinear": nonlinear,

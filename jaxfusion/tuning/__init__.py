@@ -3,12 +3,12 @@
 All Q methods share one jitted EKF/EKS likelihood (:mod:`.likelihood`).
 """
 
-from .covariance import estimate_R as estimate_R
 from ._em import EMResult as EMResult
 from ._em import alt2 as alt2
 from ._em import em as em
 from ._em import em_batch as em_batch
 from ._em import q_update as q_update
+from .covariance import estimate_R as estimate_R
 from .likelihood import negative_log_likelihood as negative_log_likelihood
 from .likelihood import output_error as output_error
 from .likelihood import with_Q as with_Q
