@@ -1,7 +1,7 @@
 """Benchmark: the particle filter under ``vmap`` over Monte Carlo keys, one core.
 
 ``jax.vmap(lambda k: jf.particle_filter(model2, ys, us, k, n, ...))(keys)`` on a CPU runs the
-keys one at a time through the single-run program (``jaxfusion._fusion.one_at_a_time``: a
+keys one at a time through the single-run program (``jaxfusion._batching.one_at_a_time``: a
 ``lax.map``).  The peer, in the same run: the batched program that plain ``vmap`` makes of
 the same filter (what the library did before; obtained here by switching ``one_at_a_time``
 off), and, as the reference, the single-run program called once per key from Python.
@@ -127,7 +127,7 @@ def main(argv=None) -> None:
 {args.samples} samples, float64), one core, XLA single-threaded; CPU time per run-step, each
 row its best of {args.rounds} interleaved rounds (3 timed calls each, after compilation).
 "one run at a time" is what the library does under `vmap` on a CPU
-(`jaxfusion._fusion.one_at_a_time`: a `lax.map` over the batch whose body is the single-run
+(`jaxfusion._batching.one_at_a_time`: a `lax.map` over the batch whose body is the single-run
 program, one kernel at these sizes where the single run is); "batched program" is plain
 `vmap`'s batched program of the same filter (the peer; the library's behaviour before);
 "single run" calls the single-run program once per key from Python.  The vmapped runs equal

@@ -141,7 +141,7 @@ def test_online_state_assignment_and_the_packed_update_agree_with_the_pure_step(
     _close(st.mean, fr.predicted_means[20])
     _close(st.cov, fr.predicted_covs[20])
     assert int(st.step) == 20 and st.step.dtype == jnp.int32
-    if jax.default_backend() == "cpu":  # the packed step compiles to one kernel (_fusion)
+    if jax.default_backend() == "cpu":  # the packed step compiles to one kernel (jaxfusion._xla)
         assert 'xla_cpu_small_call="true"' in filt._packed_program()
         assert isinstance(filt._yu_arg, jax.Array)  # [y | u] passed without a copy
     filt.reset(state)  # reset to an explicit state, too

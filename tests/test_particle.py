@@ -416,7 +416,7 @@ def test_same_key_same_result_jit_and_vmap(runs):
     assert not np.allclose(a.means, c.means)
     assert isinstance(a, ParticleFilterResult)
     # vmap over keys (the fixture) equals the single-key runs: on CPU exactly, since there a
-    # batch runs one key at a time through the same program (_fusion.one_at_a_time)
+    # batch runs one key at a time through the same program (jaxfusion._batching.one_at_a_time)
     v = runs[("ekf", 100)]
     tol = 0.0 if jax.default_backend() == "cpu" else 1e-12
     np.testing.assert_allclose(v.means[0], a.means, rtol=0, atol=tol)

@@ -11,7 +11,7 @@ yields the function value; or the function's own ``value_and_jacobian``, see
 ``process_cov``, see :func:`noise_cov`), one Cholesky factor of the innovation covariance,
 triangular solves instead of inverses, the Joseph form for the posterior covariance, one
 symmetrisation per covariance produced.  Speed: per step the cost on a CPU is the number of
-XLA kernels, not the arithmetic, so the small products (``jaxfusion._fusion.small_matmul``)
+XLA kernels, not the arithmetic, so the small products (``jaxfusion._linalg.small_matmul``)
 and factorisations below are written to fuse (see the note on ``_cholesky``); measured, this
 roughly halves the filter's own time per step at nx = 8 against plain ``@`` / LAPACK.
 """
@@ -25,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
-from .._fusion import batch_specialised
-from .._fusion import small_matmul as _mm
+from .._batching import batch_specialised
+from .._linalg import small_matmul as _mm
 from .._types import Array, Float
 
 __all__ = [
@@ -152,7 +152,7 @@ def _solve_by_rows(S, B, r):
     return (X, *_whitened_terms(L, inv_d, log_d, r))
 
 
-# S^{-1} B for a small S (n <= 8): columns on one instance, rows under vmap (_fusion).
+# S^{-1} B for a small S (n <= 8): columns on one instance, rows under vmap (jaxfusion._batching).
 _solve_unrolled = batch_specialised(_solve_by_columns, _solve_by_rows)
 
 

@@ -31,8 +31,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import as_array, check_finite, check_positive, is_concrete
-from .._fusion import one_kernel
 from .._types import Array, Float
+from .._xla import one_kernel
 from ..ssm import FilterResult, NonlinearGaussianSSM
 from ._core import _symmetrise, measurement_update, noise_cov, predict
 from ._online import OnlineArgs, aot_compile
@@ -190,7 +190,7 @@ def _forward(model, ys, us, q_scale, Rs, keep_F: bool = False):
     def step(state, inputs):
         return _step(model, state, inputs, keep_F)
 
-    # One kernel on CPU (_fusion.one_kernel): the step's ~60 small operations would otherwise
+    # One kernel on CPU (_xla.one_kernel): the step's ~60 small operations would otherwise
     # each be dispatched separately by XLA:CPU's runtime, which costs more than they compute.
     scan = one_kernel(lambda init, xs: jax.lax.scan(step, init, xs, length=N))
     final, outs = scan(_init(model), (ys, us, q_scale, Rs))

@@ -22,7 +22,7 @@ cannot lose definiteness to cancellation in float32 (three more products per ste
 
 Structure (speed): the whole backward pass — gains with an unrolled Cholesky factor of
 ``P_{k+1|k}`` and both recursions — is one ``lax.scan`` compiled on a CPU as a single kernel
-(:func:`jaxfusion._fusion.one_kernel`), like the forward pass; the cross-covariances are one
+(:func:`jaxfusion._xla.one_kernel`), like the forward pass; the cross-covariances are one
 batched product (:mod:`._batched`) afterwards.
 """
 
@@ -32,8 +32,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._fusion import one_kernel
 from .._types import Array, Float
+from .._xla import one_kernel
 from ..ssm import NonlinearGaussianSSM, SmootherResult
 from . import _batched as bl
 from ._core import _mm, _solve_unrolled, _symmetrise, noise_cov
@@ -96,7 +96,7 @@ def _backward(model, fr, Fs, us, q_scale):
 def _eks_jit(model, ys, us, q_scale, Rs) -> SmootherResult:
     model = model.astype(_dtype(model))
     fr, Fs = _forward(model, ys, us, q_scale, Rs, keep_F=True)
-    # One kernel on CPU, as the forward scan (_fusion.one_kernel).  The cross-covariances
+    # One kernel on CPU, as the forward scan (_xla.one_kernel).  The cross-covariances
     # P^s_{k+1} J_k^T are one batched product afterwards: a matrix product inside the kernel
     # costs more than the batched library call (measured ~1 µs/step on model 1).
     ms, Ps, Jts = one_kernel(lambda *a: _backward(model, *a))(fr, Fs, us, q_scale)

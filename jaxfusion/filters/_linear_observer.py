@@ -51,9 +51,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import as_array, is_concrete
-from .._fusion import one_kernel
-from .._fusion import small_matmul as mm
+from .._linalg import small_matmul as mm
 from .._types import Array, Float
+from .._xla import one_kernel
 
 __all__ = [
     "LinearObserver",
@@ -575,7 +575,7 @@ class ObserverState(NamedTuple):
 
 def _step(obs: LinearObserver, state: ObserverState, y, u):
     """One observer step; returns ``(new_state, xhat_k)`` (``k|k`` or ``k|k-1`` by form).
-    The products are :func:`~jaxfusion._fusion.small_matmul` (elementwise when small), so
+    The products are :func:`~jaxfusion._linalg.small_matmul` (elementwise when small), so
     that the scan compiles to one kernel on CPU."""
     xp = state.mean
     observed = ~jnp.isnan(y)

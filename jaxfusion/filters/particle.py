@@ -114,16 +114,12 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
-from .._fusion import (
-    _YNN_MIN_ELEMENTS,
-    columns_times_rows,
-    log_many,
-    one_at_a_time,
-    one_kernel,
-    sincos,
-    small_matmul,
-)
+from .._batching import one_at_a_time
+from .._linalg import columns_times_rows, small_matmul
 from .._types import Array, Float, PRNGKeyArray
+from .._vectorised import log_many, sincos
+from .._xla import LARGE_REDUCTION as _YNN_MIN_ELEMENTS
+from .._xla import one_kernel
 from ..ssm import NonlinearGaussianSSM
 from ._core import (
     _backward_rows,
@@ -312,7 +308,7 @@ def _mm(A: Array, B: Array) -> Array:
     library call (measured on the ``particle_filter`` scan, model 2, with the elementwise
     moments and whitening: 1000 particles, bootstrap 172 -> 150 µs per step, EKF proposal
     345 -> 314 µs; 100 particles, bootstrap 29.5 -> 25.1 µs; the online step about the same).
-    Not :func:`~jaxfusion._fusion.small_matmul`: that one bounds ``m k n`` (the filters' 8 x 8
+    Not :func:`~jaxfusion._linalg.small_matmul`: that one bounds ``m k n`` (the filters' 8 x 8
     matrices), whereas here ``n`` is the number of particles and only ``k`` must be small."""
     if B.ndim == 2 and A.ndim == 2 and A.shape[1] <= _MM_K_MAX:
         return columns_times_rows(A, B)
@@ -332,7 +328,7 @@ def _sum_rows(a: Float[Array, "n m"]) -> Float[Array, " m"]:
     32 -> 29; EKF proposal at the mean, 1000 particles, 106 -> 92; 4 or 16 blocks no better).
     The remaining rows are summed in blocks of fewer than ``_YNN_MIN_ELEMENTS`` entries each:
     XLA:CPU gives a larger reduction to a YNNPACK fusion, which keeps the filter's scan from
-    compiling as one kernel (see :mod:`jaxfusion._fusion`).  The order of the additions
+    compiling as one kernel (see :mod:`jaxfusion._xla`).  The order of the additions
     differs from ``jnp.sum``'s, so results agree to rounding.
     """
     n = a.shape[0]
@@ -469,9 +465,9 @@ def _box_muller(key, rows: int, n: int, dtype) -> Float[Array, "rows n"]:
     error function per draw): XLA duplicated that polynomial into every consumer fusion of the
     per-particle proposal, whereas ``log``, ``cos`` and ``sin`` are computed once (measured,
     model 2 at 1000 particles: the filter step 535 -> 496 µs); and one logarithm serves two
-    draws, whose sine and cosine come from :func:`~jaxfusion._fusion.sincos`'s vectorised
+    draws, whose sine and cosine come from :func:`~jaxfusion._vectorised.sincos`'s vectorised
     polynomial (bootstrap and ``"mean"`` steps ~5% faster).  The logarithm is
-    :func:`~jaxfusion._fusion.log_many`'s vectorised float64 reduction rather than the scalar
+    :func:`~jaxfusion._vectorised.log_many`'s vectorised float64 reduction rather than the scalar
     library call (bootstrap scan, A/B: 100 particles 11.6 -> 10.5 µs per step, 1000
     particles 123 -> 113).
     """
@@ -689,7 +685,7 @@ def _step(
         proposal, resampling, ess_threshold, linearise_at: static options (validated by the
             caller).
         ordinary: the step is compiled as XLA's ordinary program, not as one kernel
-            (:func:`~jaxfusion._fusion.one_kernel`), so scatters and matrix products are
+            (:func:`~jaxfusion._xla.one_kernel`), so scatters and matrix products are
             fine: systematic / stratified ancestors come from offspring counts (a scatter;
             :func:`~jaxfusion.filters.resampling.ancestors_normalised`) rather than by a
             search, and the weighted covariance is one matrix product — the same values,
@@ -811,7 +807,7 @@ def _scan_is_one_kernel(num_particles: int) -> bool:
 
 def _one_run_at_a_time(fn, model: NonlinearGaussianSSM, *args):
     """``fn(model, *args)``; under ``vmap`` (over keys, records, models) one run at a time on
-    CPU (:func:`~jaxfusion._fusion.one_at_a_time`, the model's arrays explicit arguments): the
+    CPU (:func:`~jaxfusion._batching.one_at_a_time`, the model's arrays explicit arguments): the
     cloud is already wide, and the batched program measured 1.5-2x slower per run."""
     params, static = eqx.partition(model, eqx.is_array)
     return one_at_a_time(lambda params, *a: fn(eqx.combine(params, static), *a))(params, *args)
@@ -850,7 +846,7 @@ def _pf_jit(model, ys, us, key, num_particles, proposal, resampling, ess_thresho
             return jax.lax.scan(step, state, (ys, us), length=N)
 
         if kernel:
-            run = one_kernel(run)  # on CPU, where XLA can compile it so (jaxfusion._fusion)
+            run = one_kernel(run)  # on CPU, where XLA can compile it so (jaxfusion._xla)
         final, (means, covs, ess, res) = run(_init(model, key, num_particles), ys, us)
         return ParticleFilterResult(means, covs, ess, final.log_likelihood, res)
 
@@ -901,7 +897,7 @@ def particle_filter(
 
     Jitted internally; works under ``jit`` and ``vmap`` (over keys, records, models).  Under
     ``vmap`` on a CPU the runs go one at a time through the single-run program
-    (:func:`~jaxfusion._fusion.one_at_a_time`: the cloud is already wide, and the batched
+    (:func:`~jaxfusion._batching.one_at_a_time`: the cloud is already wide, and the batched
     program measured 1.5-2x slower per run), so each run of a batch equals the single call with
     its key; elsewhere (GPU) ``vmap`` batches.  Cost per step is
     ``O(n)`` model evaluations (plus an ``O(n log n)`` resampling); the EKF proposal with

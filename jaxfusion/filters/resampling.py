@@ -98,7 +98,7 @@ def _cdf(W: Float[Array, " N"]) -> Float[Array, " N"]:
     """Cumulative weights, the last entry exactly 1 (for ``W`` summing to one)."""
     # A parallel prefix sum (pairwise, so also the more accurate), not ``jnp.cumsum``: that
     # lowers to a reduce-window, and the ``.at[-1].set`` below to a scatter, neither of which
-    # compiles inside the particle filter's one-kernel scan (``jaxfusion._fusion.one_kernel``).
+    # compiles inside the particle filter's one-kernel scan (``jaxfusion._xla.one_kernel``).
     cdf = jax.lax.associative_scan(jnp.add, W)
     # Guard against rounding: the last entry is exactly 1, so every u < 1 finds an index.
     return jnp.where(jnp.arange(W.shape[0]) == W.shape[0] - 1, jnp.ones_like(cdf), cdf)
@@ -145,7 +145,7 @@ def ancestors_normalised(
     instead of a binary search over the cumulative weights — the same indices, faster in
     XLA's ordinary program (measured, bootstrap filter on model 2, 400 samples, one core:
     1000 particles 100.4 -> 92.6 µs per step, 300: 36.5 -> 34.5), but a scatter keeps a program
-    from compiling as one kernel (``jaxfusion._fusion.one_kernel``).  ``multinomial`` always
+    from compiling as one kernel (``jaxfusion._xla.one_kernel``).  ``multinomial`` always
     searches (its points are not sorted).
     """
     n = _check_n(n)

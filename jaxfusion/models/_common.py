@@ -71,7 +71,7 @@ def augment_noise(G_core, Q_core, m0_core, P0_core, bias: bool):
 
 def blockdiag(A, B):
     """``[[A, 0], [0, B]]`` for matrices of any shapes, by concatenation: no scatter, so that
-    it can sit inside a :func:`~jaxfusion._fusion.one_kernel` (and fuses)."""
+    it can sit inside a :func:`~jaxfusion._xla.one_kernel` (and fuses)."""
     dt = jnp.result_type(A, B)
     top = jnp.concatenate([A, jnp.zeros((A.shape[0], B.shape[1]), dt)], axis=1)
     bottom = jnp.concatenate([jnp.zeros((B.shape[0], A.shape[1]), dt), B], axis=1)

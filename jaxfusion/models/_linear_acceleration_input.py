@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from .._checks import as_array, check_positive
-from .._fusion import small_matmul as mm
+from .._linalg import small_matmul as mm
 from .._types import Array, Float
 from ..robot._accelerometer import arm_acceleration_from_accelerometer
 from ..robot.dynamics import static_state

@@ -22,7 +22,7 @@ import equinox as eqx
 import jax.numpy as jnp
 
 from .._checks import as_array
-from .._fusion import small_matmul as mm
+from .._linalg import small_matmul as mm
 from .._types import Array
 from ..robot._accelerometer import accelerometer
 from ..robot.dynamics import rigid_inverse_dynamics, spring_inverse

@@ -124,7 +124,7 @@ class NonlinearModel(eqx.Module):
     def G(self, x):
         """Noise map ``(nx, nv)``: torque disturbances into the velocities."""
         dt = x.dtype
-        # Built by concatenation, not scatters: see _fusion.one_kernel.
+        # Built by concatenation, not scatters: see _xla.one_kernel.
         Gc = C.velocity_noise_map(
             self.Ts * mass_matrix_inverse(self.robot, x[0:2]),
             jnp.diag(self.Ts / self.robot.motor_inertia),

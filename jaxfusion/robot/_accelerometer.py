@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .._fusion import sincos
 from .._types import Array, Float
+from .._vectorised import sincos
 from .kinematics import _mat2, _matvec2, _rot, arm_trig, sensor_point
 from .params import TwoLinkFlexible
 

@@ -20,8 +20,8 @@ import jax
 import jax.numpy as jnp
 
 from .._checks import as_array, is_concrete
-from .._fusion import sincos
 from .._types import Array, Float
+from .._vectorised import sincos
 from .params import TwoLinkFlexible
 
 
@@ -46,7 +46,7 @@ def _mat2(a, b, c, d) -> Array:
 def arm_trig(qa: Float[Array, "2"]) -> tuple[Array, Array, Array, Array, Array, Array]:
     """``(sin q1, cos q1, sin q2, cos q2, sin q12, cos q12)`` with ``q12 = q1 + q2``.
 
-    Two sines and two cosines (:func:`jaxfusion._fusion.sincos`, materialised once per state
+    Two sines and two cosines (:func:`jaxfusion._vectorised.sincos`, materialised once per state
     under ``vmap``); ``q12``'s by the angle-addition formulas.  The arm's dynamics and sensor
     models take their trigonometry from here.
     """

@@ -1,15 +1,19 @@
-"""``jaxfusion._fusion``: ``materialise`` and ``sincos`` are exact identities / ``sin, cos``
+"""``jaxfusion._vectorised``, ``jaxfusion._batching``, ``jaxfusion._xla``: ``materialise``
+and ``sincos`` are exact identities / ``sin, cos``
 for values and derivatives (forward, reverse, second order, under ``vmap`` and ``jit``), and
 under ``vmap`` on a CPU ``materialise`` really reaches the compiled program (a conditional
 appears; without ``vmap`` it does not); ``one_kernel`` equals its function (values, derivatives,
-``vmap``), tags only what the legacy emitter compiles, and model 1's scans are tagged."""
+``vmap``) and tags only what the legacy emitter compiles (that the filters' scans really run
+as one kernel: ``tests/test_fast_path.py``)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfusion import _fusion as F
-from jaxfusion._fusion import batch_specialised, materialise, one_at_a_time, one_kernel, sincos
+from jaxfusion import _vectorised as F
+from jaxfusion._batching import batch_specialised, one_at_a_time
+from jaxfusion._vectorised import materialise, sincos
+from jaxfusion._xla import one_kernel
 
 
 def test_sincos_values_and_derivatives_equal_sin_cos():
@@ -259,46 +263,6 @@ def test_one_kernel_under_grad_vmap_and_with_closed_over_tracers():
     got = jax.jit(jax.vmap(lambda s: loss(s, x0, fused)))(scales)
     ref = jax.vmap(lambda s: loss(s, x0, _elementwise_scan))(scales)
     np.testing.assert_allclose(got, ref, rtol=1e-13)
-
-
-def test_model1_ekf_and_eks_scans_are_single_kernels_on_cpu():
-    """The point of one_kernel: model 1's forward and backward scans really are tagged calls
-    (a regression here costs ~2x in speed, not correctness)."""
-    if jax.default_backend() != "cpu":
-        return
-    import jaxfusion as jf
-
-    model = jf.models.nonlinear(jf.robot.TwoLinkFlexible(), 5e-4)
-    ys = jnp.zeros((20, model.ny))
-    us = jnp.zeros((20, 2))
-    text = jax.jit(lambda y, u: jf.eks(model, y, u).smoothed_covs).lower(ys, us).compile()
-    calls = [ln for ln in text.as_text().splitlines() if " call(" in ln and "small_call" in ln]
-    assert len(calls) == 2  # forward EKF and backward RTS pass
-
-
-def test_model2_and_model3_ekf_scans_are_single_kernels_on_cpu():
-    """Models 2 (linear transition with its own Jacobian, small products) and 3 compile to one
-    kernel too; a matrix product (``@``, or ``jacfwd`` through one) in ``f``/``h`` would not."""
-    if jax.default_backend() != "cpu":
-        return
-    import jaxfusion as jf
-
-    rb = jf.robot.TwoLinkFlexible()
-    for model, nu in ((jf.models.linear_dynamics(rb, 5e-4), 2),
-                      (jf.models.acceleration_input(rb, 5e-4), 4)):  # fmt: skip
-        ys, us = jnp.zeros((20, model.ny)), jnp.zeros((20, nu))
-        assert _tagged(lambda y, u, m=model: jf.ekf(m, y, u).filtered_means, ys, us)
-
-
-def test_linear_observer_scan_is_a_single_kernel_on_cpu():
-    if jax.default_backend() != "cpu":
-        return
-    import jaxfusion as jf
-
-    model = jf.models.linear_acceleration_input(jf.robot.TwoLinkFlexible(), 5e-4)
-    obs = jf.filters.linear_observer_from_model(model, 4, Ts=5e-4)
-    ys, us = jnp.zeros((20, model.ny)), jnp.zeros((20, 4))
-    assert _tagged(lambda y, u: jf.filters.linear_observer(obs, y, u), ys, us)
 
 
 def test_batch_specialised_runs_each_implementation_where_it_should():

@@ -1,0 +1,220 @@
+r""":func:`one_kernel`: a function compiled by XLA:CPU as a single kernel.
+
+Why.  XLA:CPU executes a compiled program as a sequence of separately dispatched *thunks*
+(one per fusion, dot, copy, ...).  A filter step on 8 x 8 matrices is dozens of them, each a
+fraction of a microsecond of arithmetic, so dispatch, not arithmetic, sets the speed.  XLA:CPU
+can instead compile a computation into one function, a single thunk, with its legacy IR
+emitter: it does so by itself for while loops that touch under 1 KiB
+(``SmallWhileLoopHoistingPass``, which turns the loop into a ``call`` with the frontend
+attribute ``xla_cpu_small_call``).  :func:`one_kernel` puts such a tagged, non-inlined
+``call`` around a function of our choosing, on CPU only; elsewhere it is a plain ``jax.jit``.
+
+The legacy emitter cannot compile custom calls (LAPACK), matrix products, scatters, sorts or
+reductions of :data:`LARGE_REDUCTION` or more entries; the lowered program is checked and such
+a call is left an ordinary one.
+
+Private APIs used, all imported here and nowhere else: ``jax._src.interpreters.partial_eval``
+(dead-code elimination of a jaxpr: a call parameter without uses aborts the legacy emitter),
+``jaxlib.mlir.ir`` (to inspect the callee and set the attributes) and the lowering registry
+``jax.interpreters.mlir``.  If any is missing or changed, :func:`one_kernel` is ``jax.jit``
+and :mod:`._switch` warns once.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+
+from .._batching import batch_specialised
+from . import _switch
+
+__all__ = ["LARGE_REDUCTION", "one_kernel"]
+
+# XLA:CPU hands a reduction whose operand has at least this many elements to a YNNPACK fusion
+# (``IsInstructionPreferredByYnn`` in xla/backends/cpu/ynn_support.cc), which the legacy
+# emitter cannot compile ("Fusion kind not implemented on CPU").  Callers that want one kernel
+# (the particle filter's sums over its cloud) keep their reductions below it.
+LARGE_REDUCTION = 4096
+
+# Frontend attributes of the call: ``inlineable="false"`` keeps XLA's call inliner away from it
+# (call_inliner.cc); ``xla_cpu_small_call="true"`` makes the CPU thunk emitter compile the
+# callee as one kernel with the legacy IR emitter (the tag SmallWhileLoopHoistingPass puts on
+# small while loops).
+_ONE_KERNEL_ATTRIBUTES = {"inlineable": "false", "xla_cpu_small_call": "true"}
+
+# StableHLO operations the legacy emitter is known to compile inside such a call.  Anything
+# else (dot_general and rank >= 3 reductions, which XLA:CPU hands to its YNNPACK fusions;
+# custom calls such as LAPACK; scatter; sort; ...) leaves the call an ordinary one.
+_SAFE_OPS = frozenset(
+    "stablehlo." + name
+    for name in (
+        "abs add and atan2 bitcast_convert broadcast_in_dim case cbrt ceil clamp compare "
+        "concatenate constant convert cosine divide dynamic_slice dynamic_update_slice "
+        "exponential exponential_minus_one floor gather get_tuple_element if iota is_finite "
+        "log log_plus_one logistic maximum minimum multiply negate not optimization_barrier or "
+        "pad power reduce remainder reshape return reverse round_nearest_even rsqrt select "
+        "shift_left shift_right_arithmetic shift_right_logical sign sine slice sqrt subtract "
+        "tan tanh transpose tuple while xor"
+    ).split()
+) | {"func.call", "func.return", "chlo.erf", "chlo.erf_inv"}
+
+try:
+    import jax.extend as jex
+    from jax._src.interpreters import partial_eval as pe  # dce_jaxpr: no public equivalent
+    from jax.interpreters import batching, mlir
+    from jaxlib.mlir import ir
+
+    _convert_constvars_jaxpr, _dce_jaxpr = pe.convert_constvars_jaxpr, pe.dce_jaxpr
+except Exception as e:  # noqa: BLE001 - any failure only costs the speed-up
+    _switch.mark_unavailable(f"cannot import JAX's internals: {type(e).__name__}: {e}")
+
+
+def _too_large_reduction(value) -> bool:
+    t = ir.RankedTensorType(value.type)
+    return t.rank > 2 or math.prod(t.shape) >= LARGE_REDUCTION
+
+
+def _callee(module, call):
+    name = ir.FlatSymbolRefAttr(call.attributes["callee"]).value
+    return ir.SymbolTable(module.operation)[name]
+
+
+def _compilable(module, op, seen) -> bool:
+    """Whether every operation nested in ``op`` (through regions and called functions) is one
+    the legacy emitter compiles (``_SAFE_OPS``; reductions of rank <= 2 only)."""
+    for region in op.regions:
+        for block in region.blocks:
+            for inner in block.operations:
+                name = inner.operation.name
+                if name not in _SAFE_OPS:
+                    return False
+                if name == "stablehlo.reduce":
+                    if any(_too_large_reduction(v) for v in inner.operands):
+                        return False
+                if name == "func.call":
+                    callee = _callee(module, inner)
+                    key = ir.StringAttr(callee.attributes["sym_name"]).value
+                    if key not in seen:
+                        seen.add(key)
+                        if not _compilable(module, callee, seen):
+                            return False
+                elif not _compilable(module, inner.operation, seen):
+                    return False
+    return True
+
+
+def _operation(value):
+    owner = value.owner
+    return owner.operation if hasattr(owner, "operation") else owner
+
+
+def _tag_lowering(ctx, *values):
+    """Attach ``_ONE_KERNEL_ATTRIBUTES`` to the ``func.call`` producing ``values`` if its callee
+    is compilable as one kernel.  An unexpected IR shape turns the fast path off (warned)."""
+    if not _switch.fast_path_enabled():
+        return list(values)
+    try:
+        call = _operation(values[0])
+        if call.name != "func.call" or any(_operation(v) != call for v in values):
+            raise TypeError(f"the tagged values come from {call.name}, not from one func.call")
+        module = ctx.module_context.module
+        if _compilable(module, _callee(module, call), set()):
+            attrs = {}
+            if "mhlo.frontend_attributes" in call.attributes:
+                old = ir.DictAttr(call.attributes["mhlo.frontend_attributes"])
+                attrs = {old[i].name: old[i].attr for i in range(len(old))}
+            for k, v in _ONE_KERNEL_ATTRIBUTES.items():
+                attrs[k] = ir.StringAttr.get(v)
+            call.attributes["mhlo.frontend_attributes"] = ir.DictAttr.get(attrs)
+    except Exception as e:  # noqa: BLE001 - an unexpected IR shape only costs the speed-up
+        _switch.mark_unavailable(f"unexpected lowered program: {type(e).__name__}: {e}")
+        _switch.warn_if_off()
+    return list(values)
+
+
+def _register():
+    p = jex.core.Primitive("jaxfusion_one_kernel")
+    p.multiple_results = True
+    p.def_impl(lambda *xs: list(xs))
+    p.def_abstract_eval(lambda *avals: list(avals))
+    batching.primitive_batchers[p] = lambda args, dims: (list(args), list(dims))
+    try:
+        # The rule inspects the caller's module, so its lowering must not be cached apart.
+        mlir.register_lowering(p, _tag_lowering, cacheable=False)
+    except TypeError:  # jax < 0.6: no lowering cache, no keyword
+        mlir.register_lowering(p, _tag_lowering)
+    return p
+
+
+_tag_p = None
+if _switch.possible():
+    try:
+        _tag_p = _register()
+    except Exception as e:  # noqa: BLE001
+        _switch.mark_unavailable(f"cannot register the lowering: {type(e).__name__}: {e}")
+
+
+def _kernel_call(flat_fn, inputs):
+    """``flat_fn(*inputs)`` (flat lists in and out) as a tagged call on CPU; batched and
+    differentiated it is the plain ``jax.jit(flat_fn)`` (:func:`batch_specialised`)."""
+    plain = jax.jit(flat_fn)
+
+    def cpu(*xs):
+        # The barrier keeps XLA from propagating constant arguments into the callee, which
+        # would leave parameters without uses: the legacy emitter aborts on those.
+        out = plain(*jax.lax.optimization_barrier(xs))
+        return _tag_p.bind(*out) if out else out
+
+    def unbatched(*xs):
+        return jax.lax.platform_dependent(*xs, cpu=cpu, default=plain)
+
+    # Batched, the operations are as wide as the batch and their dispatch no longer
+    # dominates, and the legacy emitter vectorises them worse than the fusion emitters: no
+    # kernel under vmap, the ordinary batched program.
+    return batch_specialised(unbatched, plain)(*inputs)
+
+
+def _dead_code_eliminated(closed):
+    """The jaxpr of ``closed`` with its constants as leading inputs, and which inputs it uses."""
+    jaxpr = _convert_constvars_jaxpr(closed.jaxpr)
+    return _dce_jaxpr(jaxpr, [True] * len(jaxpr.outvars))
+
+
+def one_kernel(fn):
+    """``fn`` (a function of arrays, pytrees in and out), compiled on a CPU as one kernel.
+
+    Returns a function with ``fn``'s signature and values.  On a CPU, the body is a
+    ``jax.jit`` of ``fn`` whose call XLA neither inlines nor splits into thunks (module
+    docstring), provided every operation in it is one the legacy emitter compiles (checked on
+    the lowered program; if not, it is an ordinary call).  On other platforms, and where the
+    fast path is off (:func:`~jaxfusion._xla.fast_path_enabled`), it is ``jax.jit(fn)``.
+    Under ``vmap`` it is the ordinary batched program, and derivatives are those of
+    ``jax.jit(fn)``, compiled the ordinary way.  Values ``fn`` closes over (traced ones
+    included) become explicit arguments of the call.
+    """
+    plain = jax.jit(fn)
+
+    @functools.wraps(fn)
+    def call(*args):
+        if not _switch.fast_path_enabled():
+            _switch.warn_if_off()
+            return plain(*args)
+        closed, out_shape = jax.make_jaxpr(fn, return_shape=True)(*args)
+        out_tree = jax.tree_util.tree_structure(out_shape)
+        inputs = [*closed.consts, *jax.tree_util.tree_leaves(args)]
+        try:
+            # Inputs the body does not use are dropped: the legacy emitter aborts the process
+            # on a call parameter without uses (a CHECK in IrEmitter::EmitGlobalBufferPointer).
+            jaxpr, used = _dead_code_eliminated(closed)
+        except Exception as e:  # noqa: BLE001 - JAX internals moved: no kernel, same values
+            _switch.mark_unavailable(f"jaxpr dead-code elimination failed: {type(e).__name__}")
+            _switch.warn_if_off()
+            return plain(*args)
+        inputs = [x for x, u in zip(inputs, used, strict=True) if u]
+        body = jex.core.jaxpr_as_fun(jex.core.ClosedJaxpr(jaxpr, []))
+        out = _kernel_call(lambda *xs: body(*xs), inputs)
+        return jax.tree_util.tree_unflatten(out_tree, out)
+
+    return call
