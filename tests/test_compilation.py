@@ -9,6 +9,7 @@ as one kernel: ``tests/test_fast_path.py``)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxfusion import _vectorised as F
 from jaxfusion._batching import batch_specialised, one_at_a_time
@@ -41,7 +42,7 @@ def test_batched_sincos_evaluates_each_sine_and_cosine_once_on_cpu():
     """Routing through the conditional keyed on the angles: XLA computes the sines and cosines
     once (a predicate read from the result itself made it compute them twice)."""
     if jax.default_backend() != "cpu":
-        return
+        pytest.skip("an XLA:CPU-specific form")
 
     def fn(a):
         s, c = sincos(a)
@@ -60,7 +61,7 @@ def test_log_many_within_one_ulp_of_numpy_and_falls_back():
     infinities or NaN anywhere send the array to the library (same values as ``jnp.log``);
     its derivative is ``1 / x``; small arrays and float32 use ``jnp.log`` itself."""
     if jax.default_backend() != "cpu":
-        return
+        pytest.skip("an XLA:CPU-specific form")
     rng = np.random.default_rng(1)
     x = np.concatenate(
         [
@@ -94,7 +95,7 @@ def test_sincos_polynomial_within_two_ulp_of_numpy():
     argument is tiny) and their neighbours; the path is taken (the compiled program rounds
     ``a 2/pi``); NaN, infinities and angles beyond the limit fall back to the library."""
     if jax.default_backend() != "cpu":
-        return
+        pytest.skip("an XLA:CPU-specific form")
     rng = np.random.default_rng(0)
     k = np.arange(-20000, 20000)
     a = np.concatenate(

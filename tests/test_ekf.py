@@ -129,7 +129,7 @@ def test_loglik_equals_dense_joint_gaussian():
 
 
 def test_linear_equals_pykalman():
-    pykalman = pytest.importorskip("pykalman")
+    import pykalman
     model, mats, ys, us = linear_problem(seed=2)
     kf = pykalman.KalmanFilter(
         transition_matrices=mats["F"],
@@ -223,7 +223,7 @@ def test_fully_missing_row_is_pure_prediction():
     _close(fr.predicted_means[k_miss + 1], F @ fr.filtered_means[k_miss] + B @ us[k_miss])
     _close(fr.predicted_covs[k_miss + 1], F @ fr.filtered_covs[k_miss] @ F.T + Q)
     # pykalman treats a masked row as missing too
-    pykalman = pytest.importorskip("pykalman")
+    import pykalman
     kf = pykalman.KalmanFilter(
         transition_matrices=F,
         observation_matrices=mats["H"],

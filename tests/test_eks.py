@@ -133,7 +133,7 @@ def test_noise_map_missing_data_and_time_varying_covariances():
 
 
 def test_linear_eks_equals_pykalman():
-    pykalman = pytest.importorskip("pykalman")
+    import pykalman
     from pykalman.standard import _smooth, _smooth_pair
 
     model, mats, ys, us = linear_problem(seed=3)

@@ -332,7 +332,7 @@ def test_particle_filter_on_model2_is_one_kernel_on_cpu_for_small_clouds():
     particles (no LAPACK, dot, scatter or large reduction left in the step: a regression costs
     up to ~1.5x in speed, not correctness), not above; the online step at 1000 particles too."""
     if jax.default_backend() != "cpu":
-        return
+        pytest.skip("an XLA:CPU-specific form")
     model = jf.models.linear_dynamics(jf.robot.TwoLinkFlexible(), 5e-4)
     ys, us = jnp.zeros((5, model.ny)), jnp.zeros((5, 2))
 

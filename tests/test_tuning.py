@@ -364,7 +364,7 @@ def test_em_equals_pykalman(short_lin, free_run):
     relative, and so does the log-likelihood of the result; the single M-step ``q_update``
     equals pykalman's first update.  pykalman's ``initial_state_mean/covariance`` is the prior
     of x_0, as ours."""
-    pykalman = pytest.importorskip("pykalman")
+    import pykalman
     model, res = free_run
     _, ys, _ = short_lin
     ys = np.asarray(ys)
