@@ -5,12 +5,12 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 
-.PHONY: demo test lint bench clean venv
+.PHONY: demo test test-compat lint bench clean venv
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints/pinned.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -c constraints/pinned.txt -e '.[test]'
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -20,6 +20,21 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder tests
+
+# The bottom of the declared jax range, and the fast path switched off: a smoke subset each
+# (CI runs this after `make test`).  The lowest jax gets a plain `pip install .` of its own.
+SMOKE := tests/test_fast_path.py tests/test_ekf.py tests/test_eks.py tests/test_online.py \
+         tests/test_compilation.py tests/test_robot.py
+LOW_VENV := .venv-lowest
+$(LOW_VENV)/.installed: pyproject.toml constraints/lowest.txt
+	test -x $(LOW_VENV)/bin/python || $(PYTHON) -m venv $(LOW_VENV)
+	$(LOW_VENV)/bin/python -m pip install -q --upgrade pip
+	$(LOW_VENV)/bin/python -m pip install -q -c constraints/lowest.txt . pytest pytest-xdist scipy pykalman
+	touch $@
+
+test-compat: $(STAMP) $(LOW_VENV)/.installed
+	cd tests && ../$(LOW_VENV)/bin/python -m pytest -q -n 2 -p no:cacheprovider $(SMOKE:tests/%=%)
+	JAXFUSION_ONE_KERNEL=0 $(PY) -m pytest -q -n 2 $(SMOKE)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check jaxfusion tests benchmarks
@@ -40,4 +55,4 @@ bench: $(STAMP) $(REF_VENV)/.installed
 	for f in benchmarks/*.py; do $(PY) $$f || exit 1; done
 
 clean:
-	rm -rf $(VENV) $(REF_VENV) $(DEMO_OUT) .pytest_cache
+	rm -rf $(VENV) $(REF_VENV) $(LOW_VENV) $(DEMO_OUT) .pytest_cache

@@ -3,16 +3,32 @@
 from __future__ import annotations
 
 import os
+import re
 import warnings
 
+import jaxlib
+
 ENV_VAR = "JAXFUSION_ONE_KERNEL"
+
+# The oldest jaxlib whose XLA:CPU honours the one-kernel attributes (the lowest jax that
+# pyproject.toml admits; older XLA accepts the tagged program but ignores the tag).
+OLDEST_JAXLIB = (0, 6, 2)
 
 
 class FastPathWarning(RuntimeWarning):
     """The one-kernel fast path is off on a jax where it should be on (same values, slower)."""
 
 
+def _version(text: str) -> tuple[int, ...]:
+    return tuple(int(p) for p in re.findall(r"\d+", text)[:3])
+
+
 _unavailable: str | None = None  # why this jax cannot run the fast path (None: it can)
+if _version(jaxlib.__version__) < OLDEST_JAXLIB:
+    _unavailable = (
+        f"jaxlib {jaxlib.__version__} is older than "
+        f"{'.'.join(map(str, OLDEST_JAXLIB))}, whose XLA:CPU first compiles the tagged calls"
+    )
 _warned = False
 
 
