@@ -33,6 +33,7 @@ $(LOW_VENV)/.installed: pyproject.toml constraints/lowest.txt
 	touch $@
 
 test-compat: $(STAMP) $(LOW_VENV)/.installed
+	$(LOW_VENV)/bin/python -m pip install -q --no-deps --force-reinstall .
 	cd tests && ../$(LOW_VENV)/bin/python -m pytest -q -n 2 -p no:cacheprovider $(SMOKE:tests/%=%)
 	JAXFUSION_ONE_KERNEL=0 $(PY) -m pytest -q -n 2 $(SMOKE)
 

@@ -76,11 +76,19 @@ def _rank(item) -> int:
 def pytest_configure(config):
     # pytest-xdist registers the mark itself; this keeps runs without it (-p no:xdist) quiet
     config.addinivalue_line("markers", "xdist_group(name): tests one xdist worker runs")
+    config.addinivalue_line(
+        "markers", "fast_path: checks the one-kernel form itself (skipped where it is off)"
+    )
 
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
+    from jaxfusion import _xla
+
+    off = pytest.mark.skip(reason=f"one-kernel fast path {_xla.fast_path_status()}")
     for item in items:
+        if item.get_closest_marker("fast_path") is not None and not _xla.fast_path_enabled():
+            item.add_marker(off)
         if item.get_closest_marker("xdist_group") is None:
             item.add_marker(pytest.mark.xdist_group(_group(item)))
     items.sort(key=_rank)  # stable: within a rank, collection order

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from jaxfusion import _vectorised as F
+from jaxfusion import _xla
 from jaxfusion._batching import batch_specialised, one_at_a_time
 from jaxfusion._vectorised import materialise, sincos
 from jaxfusion._xla import one_kernel
@@ -173,7 +174,12 @@ def test_materialise_reaches_the_compiled_program_only_when_batched():
 # ---------------------------------------------------------------------------------------
 # one_kernel
 # ---------------------------------------------------------------------------------------
+_ON = jax.default_backend() == "cpu" and _xla.fast_path_enabled()
+
+
 def _tagged(fn, *args) -> bool:
+    """Whether ``fn``'s compiled program carries the one-kernel tag (always False where the
+    fast path is off, or off CPU)."""
     text = jax.jit(fn).lower(*args).compile().as_text()
     return 'xla_cpu_small_call="true"' in text
 
@@ -194,8 +200,7 @@ def test_one_kernel_equals_the_function_and_is_one_call_on_cpu():
     got, ref = jax.jit(fused)(x0, xs, scale), jax.jit(_elementwise_scan)(x0, xs, scale)
     for g, r in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(ref), strict=True):
         np.testing.assert_allclose(g, r, rtol=1e-14, atol=1e-15)
-    if jax.default_backend() == "cpu":
-        assert _tagged(fused, x0, xs, scale)
+    assert _tagged(fused, x0, xs, scale) == _ON
 
 
 def test_one_kernel_leaves_what_the_legacy_emitter_cannot_compile_an_ordinary_call():
@@ -215,8 +220,7 @@ def test_one_kernel_leaves_what_the_legacy_emitter_cannot_compile_an_ordinary_ca
     # An unused input is dropped before the call (tagged, and no abort).
     unused = one_kernel(lambda x, y: jax.lax.scan(lambda c, r: (c + r, c), x[0], x))
     np.testing.assert_allclose(jax.jit(unused)(A, A[0])[0], A[0] + A.sum(0), rtol=1e-14)
-    if jax.default_backend() == "cpu":
-        assert _tagged(unused, A, A[0])
+    assert _tagged(unused, A, A[0]) == _ON
 
 
 def _weighted_row_sums(x, w):
@@ -238,8 +242,7 @@ def test_one_kernel_leaves_large_reductions_to_xla():
         fused = one_kernel(_weighted_row_sums)
         got, ref = jax.jit(fused)(x, w), jax.jit(_weighted_row_sums)(x, w)
         np.testing.assert_allclose(got[1], ref[1], rtol=1e-13)
-        if jax.default_backend() == "cpu":
-            assert _tagged(fused, x, w) == tagged
+        assert _tagged(fused, x, w) == (tagged and _ON)
 
 
 def test_one_kernel_under_grad_vmap_and_with_closed_over_tracers():
