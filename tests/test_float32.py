@@ -136,6 +136,7 @@ def test_linear_observer_float32():
 
 @pytest.mark.xfail(
     strict=True,
+    raises=AssertionError,
     reason="design_observer computes the gain L in float64 NumPy and LinearObserver promotes "
     "every matrix to the widest dtype, so an observer designed from a float32 model (or from "
     "float32 F, B, C) is float64 and filters in float64",
@@ -242,11 +243,12 @@ def sim64():
 def _assert_sim_close(log32, log64):
     _assert_float32(log32.t, log32.u, log32.y, log32.x, log32.qdda, log32.tcp)
     # The states are angles ~1 rad and their rates; RK4 with float32 adds ~eps of each per
-    # step, a random walk of ~sqrt(N) eps ~ 3e-6 relative after the N ~ 500 steps, which the
-    # stable closed loop does not amplify: angles (and the TCP, in m, arm ~1 m) within 3e-5.
+    # step, a random walk of ~sqrt(N) eps ~ 2e-6 relative after the N ~ 360 steps, which the
+    # stable closed loop does not amplify: angles (up to ~1.7 rad) and the TCP (m, links
+    # ~1 m) within 1e-5.
     x32, x64 = np.asarray(log32.x, np.float64), np.asarray(log64.x)
-    np.testing.assert_allclose(x32[:, :4], x64[:, :4], atol=3e-5)
-    _close(log32.tcp, log64.tcp, atol=3e-5)
+    np.testing.assert_allclose(x32[:, :4], x64[:, :4], atol=1e-5)
+    _close(log32.tcp, log64.tcp, atol=1e-5)
     # Rates and accelerations are derivatives: the stiff gear spring (its frequency w ~ 1e2
     # rad/s) multiplies angle errors by w for a rate and w^2 for an acceleration; the torque
     # is the controller's high-gain reaction to those errors.  Each within 1e-3 of its scale.
