@@ -434,31 +434,31 @@ def test_io_csv_missing_and_malformed_columns(tmp_path):
         for k, ln in enumerate(lines)
     ]
     path.write_text("\n".join(cut))
-    _one_line_error(path, "static table is missing column 'gy'")
+    _one_line_error(path, "missing column 'gy' of the static table")
     # a non-number in acc_x
     bad = list(lines)
     fields = bad[hs + 2].split(",")
     fields[cols.index("acc_x")] = "abc"
     bad[hs + 2] = ",".join(fields)
     path.write_text("\n".join(bad))
-    _one_line_error(path, "column 'acc_x' of the static table is malformed: 'abc'")
+    _one_line_error(path, "column 'acc_x' of the static table is not numeric: 'abc' on line")
     # a missing rotation column
     hr = lines.index("[rotation]") + 1
     bad = list(lines)
     bad[hr] = bad[hr].replace("q3", "q7")
     path.write_text("\n".join(bad))
-    _one_line_error(path, "rotation table is missing column 'q3'")
+    _one_line_error(path, "missing column 'q3' of the rotation table")
     # non-integer pose index, non-finite value, ragged row
     bad = list(lines)
     bad[hs + 1] = "0.5" + bad[hs + 1][1:]
     path.write_text("\n".join(bad))
-    _one_line_error(path, "column 'pose' of the static table is malformed: indices")
+    _one_line_error(path, "column 'pose' of the static table must hold integer indices")
     bad = list(lines)
     fields = bad[hr + 1].split(",")
     fields[1] = "nan"
     bad[hr + 1] = ",".join(fields)
     path.write_text("\n".join(bad))
-    _one_line_error(path, "column 'time' of the rotation table is malformed: non-finite")
+    _one_line_error(path, "column 'time' of the rotation table contains NaN or inf")
     bad = list(lines)
     bad[hs + 1] += ",1.0"
     path.write_text("\n".join(bad))
@@ -470,18 +470,18 @@ def test_io_npz_and_mat_errors(tmp_path, monkeypatch):
     cal.write_calibration_example(path, duration=DUR)
     arrays = dict(np.load(path))
     for drop, match in [
-        ("rotation_q3", "rotation table is missing column 'q3'"),
-        ("static_acc_z", "static table is missing column 'acc_z'"),
+        ("rotation_q3", "missing column 'q3' of the rotation table"),
+        ("static_acc_z", "missing column 'acc_z' of the static table"),
     ]:
         np.savez(path, **{k: v for k, v in arrays.items() if k != drop})
         _one_line_error(path, match)
     short = dict(arrays, static_gx=arrays["static_gx"][:-1])
     np.savez(path, **short)
-    _one_line_error(path, "column 'gx' of the static table is malformed: 5 rows")
+    _one_line_error(path, "column 'gx' of the static table has 5 rows, expected 6")
     np.savez(path, **dict(arrays, static_gz=arrays["static_gz"].astype(str)))
-    _one_line_error(path, "column 'gz' of the static table is malformed: expected numbers")
+    _one_line_error(path, "column 'gz' of the static table is not numeric")
     np.savez(path, **dict(arrays, static_gy=np.array([None] * 6, dtype=object)))
-    _one_line_error(path, "array 'static_gy' is malformed")  # allow_pickle=False
+    _one_line_error(path, "column 'gy' of the static table holds Python objects")
     np.savez(path, **{k: v for k, v in arrays.items() if not k.startswith("static")})
     _one_line_error(path, "no static table")
     with pytest.raises(ValueError, match="unsupported file type '.txt'"):

@@ -38,10 +38,9 @@ File types, chosen by suffix:
 
 * ``.csv`` — sections introduced by a line ``[static]``, ``[rotation]`` or ``[dh]``, each
   followed by a comma-separated header line of column names (any order; extra columns are
-  ignored) and the data rows.  Blank lines and lines starting with ``#`` are skipped.
+  ignored) and the data rows.  Blank lines and ``#`` comments are skipped.
 * ``.npz`` — one 1-D array per column, named ``<table>_<column>``: ``static_pose``,
-  ``static_acc_x``, ..., ``rotation_q3``, ..., ``dh_theta_offset``.  Loaded with
-  ``allow_pickle=False``.
+  ``static_acc_x``, ..., ``rotation_q3``, ..., ``dh_theta_offset``.  Never unpickled.
 * ``.mat`` — the same variable names (MATLAB row or column vectors); needs scipy.
 
 A missing or malformed column raises a one-line ``ValueError`` naming the file, the table
@@ -58,6 +57,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._columns import Columns, read_columns
 from ..robot.sixaxis import G_DEFAULT, SensorMount, SixAxisDH
 from .orientation import OrientationFit, fit_orientation
 from .position import PositionFit, axis1_speed, fit_position
@@ -124,86 +124,6 @@ class CalibrationResult(NamedTuple):
 # ----------------------------------------------------------------------------- reading
 
 
-def _err(source: str, msg: str) -> ValueError:
-    return ValueError(f"{source}: {msg}")
-
-
-def _read_csv(path: Path) -> dict[str, dict[str, np.ndarray]]:
-    src = path.name
-    tables: dict[str, dict[str, list]] = {}
-    header: list[str] | None = None
-    table: str | None = None
-    with open(path, encoding="utf-8") as fh:
-        for lineno, raw in enumerate(fh, start=1):
-            line = raw.strip()
-            if not line or line.startswith("#"):
-                continue
-            if line.startswith("[") and line.endswith("]"):
-                table = line[1:-1].strip().lower()
-                if table not in _TABLES:
-                    raise _err(
-                        src,
-                        f"line {lineno}: unknown section [{table}] (expected "
-                        "[static], [rotation] or [dh])",
-                    )
-                if table in tables:
-                    raise _err(src, f"line {lineno}: section [{table}] appears twice")
-                tables[table] = {}
-                header = None
-                continue
-            if table is None:
-                raise _err(src, f"line {lineno}: expected a section header such as [static]")
-            fields = [f.strip() for f in line.split(",")]
-            if header is None:
-                header = fields
-                dup = {c for c in header if header.count(c) > 1}
-                if dup:
-                    raise _err(src, f"{table} table has duplicate column '{sorted(dup)[0]}'")
-                tables[table] = {c: [] for c in header}
-                continue
-            if len(fields) != len(header):
-                raise _err(
-                    src,
-                    f"line {lineno} of the {table} table has {len(fields)} fields, "
-                    f"the header has {len(header)}",
-                )
-            for col, s in zip(header, fields, strict=True):
-                if col not in _TABLES[table]:
-                    continue  # extra columns are allowed and ignored
-                try:
-                    tables[table][col].append(float(s))
-                except ValueError:
-                    raise _err(
-                        src,
-                        f"column '{col}' of the {table} table is malformed: "
-                        f"'{s}' on line {lineno} is not a number",
-                    ) from None
-    return {
-        t: {c: np.asarray(v, dtype=np.float64) for c, v in cols.items()}
-        for t, cols in tables.items()
-    }
-
-
-def _split_keys(arrays: dict, src: str) -> dict[str, dict[str, np.ndarray]]:
-    tables: dict[str, dict[str, np.ndarray]] = {}
-    for key, value in arrays.items():
-        for t in _TABLES:
-            if key.startswith(t + "_") and key[len(t) + 1 :] in _TABLES[t]:
-                tables.setdefault(t, {})[key[len(t) + 1 :]] = value
-    return tables
-
-
-def _read_npz(path: Path) -> dict[str, dict[str, np.ndarray]]:
-    out = {}
-    with np.load(path, allow_pickle=False) as z:
-        for key in z.files:
-            try:
-                out[key] = z[key]
-            except ValueError as e:  # object arrays need pickle
-                raise _err(path.name, f"array '{key}' is malformed: {e}") from None
-    return _split_keys(out, path.name)
-
-
 def _scipy_io():
     try:
         import scipy.io
@@ -215,79 +135,53 @@ def _scipy_io():
     return scipy.io
 
 
-def _read_mat(path: Path) -> dict[str, dict[str, np.ndarray]]:
-    arrays = _scipy_io().loadmat(str(path))
-    arrays = {k: v for k, v in arrays.items() if not k.startswith("__")}
-    for k, v in arrays.items():  # MATLAB vectors are (1, n) or (n, 1)
-        if isinstance(v, np.ndarray) and v.ndim == 2 and 1 in v.shape:
-            arrays[k] = v.reshape(-1)
-    return _split_keys(arrays, path.name)
+_KEYS = tuple(f"{t}_{c}" for t, cols in _TABLES.items() for c in cols)
 
 
-def _column(tables, table: str, col: str, src: str) -> np.ndarray:
-    if col not in tables[table]:
-        raise _err(src, f"{table} table is missing column '{col}'")
-    v = np.asarray(tables[table][col])
-    bad = f"column '{col}' of the {table} table is malformed"
-    if v.ndim != 1:
-        raise _err(src, f"{bad}: expected a 1-D column, got shape {v.shape}")
-    if not (np.issubdtype(v.dtype, np.integer) or np.issubdtype(v.dtype, np.floating)):
-        raise _err(src, f"{bad}: expected numbers, got dtype {v.dtype}")
-    v = v.astype(np.float64)
-    if not np.all(np.isfinite(v)):
-        raise _err(src, f"{bad}: non-finite value in row {int(np.argmin(np.isfinite(v)))}")
-    if (table, col) in _INTEGER:
-        if not np.all(v == np.round(v)):
-            raise _err(src, f"{bad}: indices must be integers")
-    return v
+def _table(cols: Columns, table: str) -> dict[str, np.ndarray]:
+    """The table's columns, all finite and as long as its first; indices integer."""
+    first = cols.column(f"{table}_{_TABLES[table][0]}", finite=True)
+    if len(first) == 0:
+        raise cols.error(f"the {table} table has no rows")
+    out = {c: cols.column(f"{table}_{c}", rows=len(first), finite=True) for c in _TABLES[table]}
+    for c in _TABLES[table]:
+        if (table, c) in _INTEGER and not np.all(out[c] == np.round(out[c])):
+            raise cols.error(f"column {cols.label(f'{table}_{c}')} must hold integer indices")
+    return out
 
 
-def _table(tables, table: str, src: str) -> dict[str, np.ndarray]:
-    cols = {c: _column(tables, table, c, src) for c in _TABLES[table]}
-    n = len(cols[_TABLES[table][0]])
-    for c, v in cols.items():
-        if len(v) != n:
-            raise _err(
-                src,
-                f"column '{c}' of the {table} table is malformed: {len(v)} rows, "
-                f"column '{_TABLES[table][0]}' has {n}",
-            )
-    if n == 0:
-        raise _err(src, f"{table} table has no rows")
-    return cols
+def _has(cols: Columns, table: str) -> bool:
+    return any(k.startswith(table + "_") for k in cols.arrays)
 
 
-def _assemble(tables, src: str) -> CalibrationData:
-    if "static" not in tables:
-        raise _err(src, "no static table (a [static] section or static_* arrays) found")
-    st = _table(tables, "static", src)
+def _assemble(cols: Columns) -> CalibrationData:
+    if not _has(cols, "static"):
+        raise cols.error("no static table (a [static] section or static_* arrays) found")
+    st = _table(cols, "static")
     acc = np.stack([st["acc_x"], st["acc_y"], st["acc_z"]], axis=1)
     up = np.stack([st["gx"], st["gy"], st["gz"]], axis=1)
     norm = np.linalg.norm(up, axis=1)
     if np.any(norm == 0):
-        raise _err(
-            src,
-            f"column 'gx' of the static table is malformed: the direction "
-            f"(gx, gy, gz) is zero in row {int(np.argmin(norm))}",
+        raise cols.error(
+            f"column 'gx' of the static table: the direction (gx, gy, gz) is zero in row "
+            f"{int(np.argmin(norm))}"
         )
     data = dict(
         static_pose=st["pose"].astype(np.int64), static_acc=acc, static_up=up / norm[:, None]
     )
-    if "rotation" in tables:
-        ro = _table(tables, "rotation", src)
+    if _has(cols, "rotation"):
+        ro = _table(cols, "rotation")
         data.update(
             rotation_config=ro["config"].astype(np.int64),
             rotation_time=ro["time"],
             rotation_q=np.stack([ro[f"q{i}"] for i in range(1, 7)], axis=1),
             rotation_acc=np.stack([ro["acc_x"], ro["acc_y"], ro["acc_z"]], axis=1),
         )
-    if "dh" in tables:
-        dh = _table(tables, "dh", src)
+    if _has(cols, "dh"):
+        dh = _table(cols, "dh")
         if len(dh["a"]) != 6:
-            raise _err(
-                src,
-                f"column 'a' of the dh table is malformed: expected 6 rows (one "
-                f"per joint), got {len(dh['a'])}",
+            raise cols.error(
+                f"column 'a' of the dh table has {len(dh['a'])} rows, expected 6 (one per joint)"
             )
         data["robot"] = SixAxisDH(**{c: jnp.asarray(dh[c]) for c in DH_COLUMNS})
     return CalibrationData(**data)
@@ -303,19 +197,13 @@ def load_calibration_data(path: str | os.PathLike) -> CalibrationData:
         :class:`CalibrationData` (NumPy float64 arrays; up directions normalised).
 
     Raises:
-        ValueError: one line naming the file, table and column for a missing or malformed
-            column (non-numeric, non-finite, wrong length, non-integer index), or an
-            unsupported suffix.
+        ValueError: one line naming the file (and the table and column) for a missing or
+            malformed file or column (see :mod:`jaxfusion._columns`: unreadable, pickled,
+            non-numeric, 2-D, duplicated, non-finite, wrong length, non-integer index), or
+            an unsupported suffix.
         ImportError: for ``.mat`` without scipy.
     """
-    path = Path(path)
-    suffix = path.suffix.lower()
-    readers = {".csv": _read_csv, ".npz": _read_npz, ".mat": _read_mat}
-    if suffix not in readers:
-        raise ValueError(f"{path.name}: unsupported file type '{suffix}' (use .csv, .npz, .mat)")
-    if not path.is_file():
-        raise FileNotFoundError(f"calibration log not found: {path}")
-    return _assemble(readers[suffix](path), path.name)
+    return _assemble(read_columns(path, _KEYS, sections=tuple(_TABLES)))
 
 
 # ----------------------------------------------------------------------------- writing
