@@ -6,16 +6,16 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from jaxfusion.filters._linear_observer import (
+from jaxfusion.filters import (
     LinearObserver,
     default_poles,
     design_observer,
     linear_observer,
-    observable_dimension,
     observer_init,
     observer_step,
     place_poles,
 )
+from jaxfusion.filters._pole_placement import observable_dimension
 from jaxfusion.ssm import zoh
 
 

@@ -1,5 +1,6 @@
 """The ahead-of-time compilation and argument handling shared by the online steppers
-(:class:`~jaxfusion.filters.OnlineEKF`, :class:`~jaxfusion.filters.OnlinePF`)."""
+(:class:`~jaxfusion.filters.OnlineEKF`, :class:`~jaxfusion.filters.OnlinePF`,
+:class:`~jaxfusion.filters.OnlineObserver`)."""
 
 from __future__ import annotations
 
@@ -72,8 +73,8 @@ class OnlineArgs:
             self._compile(int(nu))
 
     def update(self, y, u=None) -> np.ndarray:
-        """Advance the internal ``state`` by one sample; return the filtered mean as NumPy."""
-        self.state, mean, _ = self.step(self.state, y, u)
+        """Advance the internal ``state`` by one sample; return the estimate as NumPy."""
+        self.state, mean, *_ = self.step(self.state, y, u)
         return np.asarray(mean)
 
     def reset(self, state=None) -> None:
@@ -116,9 +117,14 @@ class OnlineArgs:
         lowered again, so under the settings in force now)."""
         return self._packed_call.lower(self._packed_state, self._yu_arg).compile().as_text()
 
+    _none_u_is_zero = False  # u=None: the zero input of any size, or only for nu = 0
+
     def _args(self, y, u):
         y = np.asarray(y, self._np_dtype)
-        u = self._zero_u if u is None and self.nu in (None, 0) else np.asarray(u, self._np_dtype)
+        if u is None and (self._none_u_is_zero or self.nu in (None, 0)):
+            u = self._zero_u
+        else:
+            u = np.asarray(u, self._np_dtype)
         if self._compiled is None:
             if u.ndim != 1:
                 raise ValueError(f"u must have shape (nu,), got {tuple(u.shape)}")
