@@ -328,8 +328,7 @@ def ekf_step(
     of the model are traced, everything else is static), so repeated calls with new values
     (new ``y``, ``u``, ``state``, or new array values in the model) do not retrace.  The
     dispatch is a plain ``jax.jit`` keyed on the model's tree structure and non-array leaves,
-    which costs a few microseconds of Python per call rather than a full ``eqx.filter_jit``
-    partition.
+    which does less Python work per call than a full ``eqx.filter_jit`` partition.
 
     Args:
         model: :class:`~jaxfusion.NonlinearGaussianSSM` (not re-validated here; see
@@ -367,12 +366,12 @@ class OnlineEKF(OnlineArgs):
     Trade-off: the model's arrays (``Q``, ``R``, the robot parameters inside ``f``/``h``, ...)
     are *constants* of the compiled step — that is what makes a call cheap (only ``state, y, u``
     cross into the executable, and XLA folds the constants) — so changing a value (a new ``Q``
-    after tuning, say) needs a new :func:`ekf_online` (one compilation, ~seconds).  Use
+    after tuning, say) needs a new :func:`ekf_online` (one compilation).  Use
     :func:`ekf_step` where the model changes between calls, or for ``q_scale`` / a per-step
     ``R``.
 
     Latency: a call's cost is mostly JAX's dispatch, which grows with the number of arrays
-    crossing into and out of the executable (~2 µs each, measured).  :meth:`update` therefore
+    crossing into and out of the executable.  :meth:`update` therefore
     runs a second executable of the same step on one *packed* state vector
     ``[m_{k|k} | m_{k+1|k} | vec P_{k+1|k} | log-likelihood]`` and one ``[y | u]`` vector (one
     array in each way besides the state; the step counter is kept in Python), compiled as

@@ -98,7 +98,7 @@ def _eks_jit(model, ys, us, q_scale, Rs) -> SmootherResult:
     fr, Fs = _forward(model, ys, us, q_scale, Rs, keep_F=True)
     # One kernel on CPU, as the forward scan (_xla.one_kernel).  The cross-covariances
     # P^s_{k+1} J_k^T are one batched product afterwards: a matrix product inside the kernel
-    # costs more than the batched library call (measured ~1 µs/step on model 1).
+    # costs more than the batched library call.
     ms, Ps, Jts = one_kernel(lambda *a: _backward(model, *a))(fr, Fs, us, q_scale)
     cross = bl.mm(Ps[1:], Jts)
     return SmootherResult(ms, Ps, cross, fr.log_likelihood, fr)

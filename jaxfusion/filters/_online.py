@@ -23,14 +23,14 @@ def aliased_buffer(n: int, dtype) -> tuple[np.ndarray, jax.Array | np.ndarray]:
     its place, on the same memory: a JAX array made from it without a copy (DLPack) where the
     default backend is the CPU, else the buffer itself.
 
-    Why: a NumPy argument of a jitted call is copied into a new device buffer on every call
-    (measured on model 1's online EKF step, sync dispatch, in-process A/B: ~5-8 µs of a
-    ~30 µs call); a JAX array is passed as it is.  Writing the NumPy buffer changes the JAX
-    array's values, which JAX assumes immutable, so the pair is for a caller that writes the
-    buffer only while no computation reading it is in flight (:meth:`OnlineArgs.update` reads
-    each result back before it returns) and never reads the JAX array itself (its host copy
-    could be cached).  The sharing is checked (same address), not assumed: if DLPack copies
-    (an unaligned buffer, another JAX version), the buffer itself is returned.
+    Why: a NumPy argument of a jitted call is copied into a new device buffer on every call,
+    a sizeable part of a small step's latency; a JAX array is passed as it is.  Writing the
+    NumPy buffer changes the JAX array's values, which JAX assumes immutable, so the pair is
+    for a caller that writes the buffer only while no computation reading it is in flight
+    (:meth:`OnlineArgs.update` reads each result back before it returns) and never reads the
+    JAX array itself (its host copy could be cached).  The sharing is checked (same address),
+    not assumed: if DLPack copies (an unaligned buffer, another JAX version), the buffer
+    itself is returned.
     """
     dtype = np.dtype(dtype)
     pad = max(1, 64 // dtype.itemsize)
@@ -61,7 +61,7 @@ class OnlineArgs:
         if not jnp.issubdtype(self.dtype, jnp.floating):
             raise ValueError(f"dtype must be a floating dtype, got {self.dtype}")
         self.model = model.astype(self.dtype)
-        # plain ints for the per-call checks (the module's nx/ny properties cost ~5 µs a call)
+        # plain ints for the per-call checks: the module's nx/ny properties are slow to read
         self._nx, self._ny = self.model.nx, self.model.ny
         self.initial_state = make_state(self.model)
         self.state = self.initial_state
@@ -88,8 +88,8 @@ class OnlineArgs:
         the same memory that is passed to the step).
 
         A jitted function rather than an ahead-of-time ``Compiled``: called with arguments of
-        the types it was compiled for, it takes JAX's C++ dispatch path, ~2 µs less per call
-        (measured on model 1's EKF step called from Python, in-process A/B).  It is compiled by
+        the types it was compiled for, it takes JAX's C++ dispatch path, which does less
+        Python work per call.  It is compiled by
         two pure calls whose results are dropped: one with the current packed state and one
         with that call's result, a state committed to the device as all later ones are, so that
         neither kind of state makes a later call trace or compile.

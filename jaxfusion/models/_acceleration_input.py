@@ -33,8 +33,8 @@ from ._linear_dynamics import _ConstantMap
 N_CORE = 8
 
 
-def _velocity_noise_map(robot: TwoLinkFlexible, Ts, bias: bool):
-    """``G`` of models 3 and 4: arm-acceleration and motor-torque noise into the velocities."""
+def _velocity_noise_map(robot: TwoLinkFlexible, Ts):
+    """``G`` of model 3: arm-acceleration and motor-torque noise into the velocities."""
     dt = robot.l.dtype
     return C.velocity_noise_map(
         Ts * jnp.eye(2, dtype=dt), jnp.diag(Ts / robot.motor_inertia)
@@ -96,7 +96,7 @@ def acceleration_input(
     mod = AccelerationInputModel(robot, float(Ts), method, int(substeps), bool(bias))
     m0 = static_state(robot, qa0)
     P0 = C.diag_sq(1e-3, 1e-3, 1e-3, 1e-3, 1e-2, 1e-2, 1e-2, 1e-2, dtype=dt)
-    Gc = _velocity_noise_map(robot, Ts, bias)
+    Gc = _velocity_noise_map(robot, Ts)
     G, Q, m0, P0 = C.augment_noise(Gc, jnp.diag(noise_std**2), m0, P0, bias)
     R = C.diag_sq(qm_std, qm_std, dtype=dt)
     return NonlinearGaussianSSM(mod.f, mod.h, Q, R, m0, P0, G=_ConstantMap(G))

@@ -57,12 +57,12 @@ def with_bias_transition(x_core_next, x, n_core: int, bias: bool):
 
 
 def augment_noise(G_core, Q_core, m0_core, P0_core, bias: bool):
-    """Block-append bias states to ``G``, ``Q``, ``m0`` and ``P0`` (identity noise map)."""
+    """Block-append bias states to ``G``, ``Q``, ``m0`` and ``P0`` (identity noise map).
+    ``G_core=None`` (a model whose noise map is a method) gives ``G = None``."""
     if not bias:
         return G_core, Q_core, m0_core, P0_core
-    nx, nv = G_core.shape
-    dt = G_core.dtype
-    G = blockdiag(G_core, jnp.eye(N_BIAS, dtype=dt))
+    dt = Q_core.dtype
+    G = None if G_core is None else blockdiag(G_core, jnp.eye(N_BIAS, dtype=dt))
     Q = blockdiag(Q_core, jnp.diag(jnp.asarray(BIAS_WALK_STD, dtype=dt) ** 2))
     P0 = blockdiag(P0_core, jnp.diag(jnp.asarray(BIAS_PRIOR_STD, dtype=dt) ** 2))
     m0 = jnp.concatenate([m0_core, jnp.zeros(N_BIAS, dtype=dt)])

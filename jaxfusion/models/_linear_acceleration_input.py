@@ -16,8 +16,8 @@ discretised exactly (zero-order hold, one matrix exponential): ``x_{k+1} = F x_k
 the model exactly linear (:func:`acceleration_input_signal`): ``qdd_a^IN`` from the
 accelerometer at the measured motor angles, and the torque with the Coulomb friction the
 linear model lacks compensated at the measured motor speed, ``tau - fc tanh(qd_m / fc_eps)``
-(:func:`friction_compensated_torque`; measured on SIM1 with the EKF: 2.5 mm TCP RMSE without
-this compensation, 0.8 mm with it).  With ``bias=True`` the second bias pair is an
+(:func:`friction_compensated_torque`; without it the missing Coulomb torque is a large part
+of the TCP error).  With ``bias=True`` the second bias pair is an
 arm-acceleration input bias ``b_qdd`` [rad/s^2] (``qdd_a = qdd_a^IN - b_qdd``), linear too.
 """
 

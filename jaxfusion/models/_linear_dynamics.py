@@ -89,8 +89,8 @@ def linear_dynamics(
         jerk_std: std of the jerk disturbance ``v`` [rad/s^3] (``Q = diag(std^2)``).  The
             default is large enough for the particle filter (OBS4): with 20 rad/s^3 its
             particles lose the track on SIM2/SIM3 (the one-step spread of the positions is too
-            small to follow a model error), with 100–200 they follow it (measured: SIM2 PF
-            0.77 mm, EKF 0.79 mm); the EKF's error is the same for 20–200.
+            small to follow a model error), with 100–200 they follow it; the EKF's error is
+            the same for 20–200.
         qm_std, acc_std: measurement noise std.
     """
     C.check_common(Ts, "exact", ("exact",), 1)

@@ -11,7 +11,7 @@ where ``w_a`` and ``w_m`` are torque disturbances on the arm and motor sides [N 
 ``G(x) = [0; T_s M_a(q_a)^{-1}, 0; 0, T_s M_m^{-1}]`` (state dependent, as the seed's
 ``g(x_k)``).
 
-Discretisation (measured by :mod:`jaxfusion.models.discretisation`; asserted in
+Discretisation (computed by :mod:`jaxfusion.models.discretisation`; asserted in
 ``tests/test_models.py``): at ``Ts = 0.5 ms`` Euler forward is stable for the default robot —
 its stability limit is ``Ts ≈ 1.19 ms`` — but a 4× stiffer gearbox with half the damping moves
 the limit to ``≈ 0.19 ms`` and Euler *diverges* at 0.5 ms although the physics is stable.
@@ -138,9 +138,8 @@ class NonlinearModel(eqx.Module):
         zero angle rows, ``T_s M_a(q_a)^{-1}`` into the arm velocities, the constant diagonal
         ``T_s / (eta^2 J_m)`` into the motor velocities, the identity into the bias states —
         only the products of non-zero entries, by :func:`~jaxfusion.models._common.
-        sparse_congruence` (the filters' process covariance; measured: ``vmap`` of the EKF
-        over 1000 runs ~5 % faster than the products of the velocity rows of ``G``, which were
-        ~7 % faster than the full ``(nx, nv)`` products)."""
+        sparse_congruence` (the filters' process covariance; under ``vmap`` this does less
+        work than products of the velocity rows of ``G`` or of the full ``(nx, nv)`` map)."""
         a = self.Ts * mass_matrix_inverse(self.robot, x[0:2])
         dm = self.Ts / self.robot.motor_inertia
         nv = Qs.shape[0]
@@ -187,8 +186,7 @@ def nonlinear(
     m0 = static_state(robot, qa0)
     P0 = C.diag_sq(1e-3, 1e-3, 1e-3, 1e-3, 1e-2, 1e-2, 1e-2, 1e-2, dtype=dt)
     Q = jnp.diag(torque_std.astype(dt) ** 2)
-    Gdummy = jnp.zeros((N_CORE, 4), dtype=dt)
-    _, Q, m0, P0 = C.augment_noise(Gdummy, Q, m0, P0, bias)
+    _, Q, m0, P0 = C.augment_noise(None, Q, m0, P0, bias)  # G is the model's method
     R = C.diag_sq(qm_std, qm_std, acc_std, acc_std, dtype=dt)
     return NonlinearGaussianSSM(
         C.WithJacobian(mod, "f"), C.WithJacobian(mod, "h"), Q, R, m0, P0, G=C.NoiseMap(mod)

@@ -95,8 +95,8 @@ def accelerometer_and_jacobians(
     same terms: with ``beta = q2 + acc_angle``, ``theta = q1 + beta``, only ``e(beta)`` and
     ``e(theta)`` depend on ``qa`` (``d/dq2`` of both, ``d/dq1`` of the gravity term), the
     centripetal terms are quadratic in ``qd1`` and ``qd12 = qd1 + qd2`` and the reading is
-    linear in ``qdd_a``.  Equal to ``jax.jacfwd`` of :func:`accelerometer` (tested); measured,
-    ~3-4 % of a ``vmap``-ed EKF step on model 1 faster than a 6-wide forward-mode pass.
+    linear in ``qdd_a``.  Equal to ``jax.jacfwd`` of :func:`accelerometer` (tested), and
+    cheaper inside a ``vmap``-ed EKF step than a 6-wide forward-mode pass.
     """
     t = _SensorTerms(robot, qa, qda, qdda)
     g = robot.g

@@ -85,8 +85,8 @@ def spring_inverse(robot: TwoLinkFlexible, torque: Float[Array, "2"], iters: int
     :math:`\delta \leftarrow \delta - r s / (s^2 - 3 k_3 \delta r)` (Halley, cubic
     convergence, one division like a Newton step), from :math:`\delta = \tau / k`.  Four steps
     reach machine precision up to 2.5x the gearbox's working range (``|delta| <= 5e-3`` on
-    the default robot) and ~3e-11 relative at 5x, where the six Newton steps this replaced
-    left 3e-7 (and cost ~7 % more of model 2's ``h`` over 1000 particles).  Derivatives (with
+    the default robot) and ~3e-11 relative at 5x, more accurate than Newton's method in
+    more steps.  Derivatives (with
     respect to ``torque``, ``k`` and ``k3``) come from the implicit function theorem rather
     than by differentiating the iteration: :math:`T(\delta) = \tau` gives
     :math:`d\delta = (d\tau - \delta\, dk - \delta^3 dk_3) / (k + 3 k_3 \delta^2)`, one
@@ -244,8 +244,8 @@ def arm_acceleration_and_jacobian(
     ``beta = m_2 l_1 l_{c2}`` only ``M_{11} = .. + 2 beta cos q_2`` and ``M_{12} = .. + beta cos
     q_2`` vary, ``C = beta sin q_2 (-(2 qd_1 qd_2 + qd_2^2), qd_1^2)`` and ``G`` is a sum of
     ``cos q_1`` and ``cos q_{12}`` terms; ``M_a^{-1}`` in closed form.  ``tests/test_online.py``
-    checks the result against ``jax.jacfwd`` of :func:`arm_acceleration` (measured: ~3 % of a
-    ``vmap``-ed EKF step on model 1 faster than 2-wide forward-mode autodiff of the pieces).
+    checks the result against ``jax.jacfwd`` of :func:`arm_acceleration`; the closed form is
+    cheaper inside a ``vmap``-ed EKF step than 2-wide forward-mode autodiff of the pieces.
     """
     delta = qa - qm
     T, Tp = _elementwise_derivative(lambda dl: spring(robot, dl), delta)
