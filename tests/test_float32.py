@@ -134,13 +134,6 @@ def test_linear_observer_float32():
     _close(x32, x64, atol=50 * EPS32 * np.abs(x64).max())
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="design_observer computes the gain L in float64 NumPy and LinearObserver promotes "
-    "every matrix to the widest dtype, so an observer designed from a float32 model (or from "
-    "float32 F, B, C) is float64 and filters in float64",
-)
 def test_linear_observer_from_float32_model_is_float32():
     obs32 = jf.filters.linear_observer_from_model(MODEL32, 1, poles=POLES)
     _assert_float32(obs32.F, obs32.L)
@@ -263,12 +256,6 @@ def _assert_sim_close(log32, log64):
         assert err < 1e-3, (name, err)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=TypeError,
-    reason="default_gains of a float32 robot are float64, so simulate's scan carry turns "
-    "float64 (TypeError: carry input float32[8], output float64[8])",
-)
 def test_simulate_float32_default_gains(sim64):
     s, traj = _scenario()
     log32 = jf.sim.simulate(_f32(s), _f32(traj), jax.random.PRNGKey(0))

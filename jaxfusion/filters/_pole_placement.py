@@ -447,6 +447,8 @@ def design_observer(
         L = place_poles(Fn, Cn @ Fn, poles)
     else:
         L = place_poles(Fn, Cn, poles)
+    # Designed in float64, used in the model's working precision.
+    L = jnp.asarray(L, jnp.result_type(F, B, C))
     return LinearObserver(F, B, C, L, x0=x0, D=D, form=form)
 
 
@@ -474,8 +476,9 @@ def linear_observer_from_model(
     C, D = jac(model.h, x0, u0)
     x1 = x0 + 0.37 * (1.0 + jnp.abs(x0))
     u1 = u0 + 0.59
-    lin = np.allclose(model.f(x1, u1), F @ x1 + B @ u1, rtol=1e-9, atol=1e-9) and np.allclose(
-        model.h(x1, u1), C @ x1 + D @ u1, rtol=1e-9, atol=1e-9
+    tol = max(1e-9, 1e3 * float(jnp.finfo(x0.dtype).eps))  # rounding of the working dtype
+    lin = np.allclose(model.f(x1, u1), F @ x1 + B @ u1, rtol=tol, atol=tol) and np.allclose(
+        model.h(x1, u1), C @ x1 + D @ u1, rtol=tol, atol=tol
     )
     if not lin:
         raise ValueError("model must be linear in (x, u) for a linear observer (as model 4 is)")

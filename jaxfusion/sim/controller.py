@@ -46,7 +46,8 @@ def default_gains(robot: TwoLinkFlexible, bandwidth: float = 25.0) -> PIDGains:
     """
     from ..robot.dynamics import mass_matrix
 
-    J = jnp.diag(mass_matrix(robot, jnp.array([1.2, -1.5]))) + robot.motor_inertia
+    dtype = jnp.result_type(robot.motor_inertia)  # the robot's working precision
+    J = jnp.diag(mass_matrix(robot, jnp.array([1.2, -1.5], dtype))) + robot.motor_inertia
     w = bandwidth
     return PIDGains(kp=J * w**2, ki=J * w**3 / 10.0, kd=2.0 * J * w)
 
