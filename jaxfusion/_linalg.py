@@ -76,7 +76,7 @@ def _mm_small_jvp(primals, tangents):
 def small_matmul(A: jax.Array, B: jax.Array) -> jax.Array:
     """``A @ B`` for a matrix ``A (m, k)`` and a matrix ``(k, n)`` or vector ``(k,)`` ``B``,
     written elementwise when small (see the note above), so that it fuses, and compiles inside
-    :func:`one_kernel` (a ``dot`` does not)."""
+    :func:`~jaxfusion._xla.one_kernel` (a ``dot`` does not)."""
     k = A.shape[1]
     n = B.shape[1] if B.ndim == 2 else 1
     if k == 0 or k > _MM_K_MAX or A.shape[0] * k * n > _MM_MAX:
