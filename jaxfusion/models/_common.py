@@ -139,7 +139,7 @@ class NoiseMap(eqx.Module):
 class WithJacobian(eqx.Module):
     """``model.f`` or ``model.h`` of an estimation model as a callable ``(x, u) -> value`` that
     also offers the structure-aware ``value_and_jacobian(x, u)`` the filters look for
-    (:func:`jaxfusion.filters.value_and_jacobian`), from the model's ``<name>_and_jacobian``
+    (:func:`jaxfusion.filters._core.value_and_jacobian`), from the model's ``<name>_and_jacobian``
     method."""
 
     model: eqx.Module
