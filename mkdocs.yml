@@ -24,7 +24,16 @@ nav:
       - notebooks/03_particle_filter.ipynb
       - notebooks/04_covariance_tuning.ipynb
       - notebooks/05_calibration.ipynb
-  - Performance: performance.md
+  - Performance:
+      - performance.md
+      - Benchmark results:
+          - benchmarks/results/filters.md
+          - benchmarks/results/filters_all_cores.md
+          - benchmarks/results/realtime.md
+          - benchmarks/results/pf_vmap.md
+          - benchmarks/results/simulate.md
+          - benchmarks/results/tuning.md
+          - benchmarks/results/tuning_all_cores.md
   - Command line: cli.md
   - File formats: formats.md
   - API reference:
@@ -44,8 +53,8 @@ exclude_docs: |
   _scripts/
 
 hooks:
-  # Serves notebooks/*.ipynb as pages under notebooks/ (one copy of each notebook).
-  - docs/_scripts/notebooks.py
+  # notebooks/*.ipynb and benchmarks/results/*.md as pages (one copy of each).
+  - docs/_scripts/outside_pages.py
 
 markdown_extensions:
   - admonition
