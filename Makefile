@@ -6,6 +6,7 @@ STAMP  := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 
 .PHONY: demo test lint bench clean venv
+.PHONY: docs
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -20,6 +21,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadgroup --no-loadscope-reorder tests
+
+# The documentation site in site/ (strict: a broken reference fails), notebooks executed.
+docs: $(STAMP)
+	JAXFUSION_DOCS_EXECUTE=true $(PY) -m mkdocs build --strict -d site
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check jaxfusion tests benchmarks
