@@ -1,6 +1,5 @@
 site_name: jaxfusion
 site_description: Differentiable state estimation in JAX for flexible industrial robots
-repo_name: jaxfusion
 docs_dir: docs
 strict: true
 
