@@ -78,8 +78,9 @@ plugins:
   - autorefs:
       resolve_closest: true
   - mkdocs-jupyter:
+      include: ["*.ipynb"]
       # The notebooks are stored without outputs.  `make docs` runs them
-      # (JAXFUSION_DOCS_EXECUTE=1); the test build does not.
+      # (JAXFUSION_DOCS_EXECUTE=true, a YAML boolean); the test build does not.
       execute: !ENV [JAXFUSION_DOCS_EXECUTE, false]
       allow_errors: false
       include_source: true
