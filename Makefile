@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 DEMO_OUT ?= demo_out
 
-.PHONY: demo test test-compat lint bench clean venv
+.PHONY: demo test test-compat docs lint bench clean venv
 
 $(STAMP): pyproject.toml constraints/pinned.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -36,6 +36,10 @@ test-compat: $(STAMP) $(LOW_VENV)/.installed
 	$(LOW_VENV)/bin/python -m pip install -q --no-deps --force-reinstall .
 	cd tests && ../$(LOW_VENV)/bin/python -m pytest -q -n 2 -p no:cacheprovider $(SMOKE:tests/%=%)
 	JAXFUSION_ONE_KERNEL=0 $(PY) -m pytest -q -n 2 $(SMOKE)
+
+# The documentation site in site/ (strict: a broken reference fails), notebooks executed.
+docs: $(STAMP)
+	JAXFUSION_DOCS_EXECUTE=true $(PY) -m mkdocs build --strict -d site
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check jaxfusion tests benchmarks
