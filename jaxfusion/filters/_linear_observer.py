@@ -247,15 +247,15 @@ class OnlineObserver(OnlineArgs):
     """A linear observer for a real-time loop: :func:`_step` compiled ahead of time with the
     matrices frozen in.  Build it with :func:`observer_online`.
 
-    :meth:`step` is pure (``(state, y, u) -> (state, xhat)``); :meth:`update` keeps the state
-    in the object.  Both run the step :func:`linear_observer` scans, so a loop over a record
+    :meth:`step` is pure (``(state, y, u) -> (state, xhat)``); ``update`` (inherited) keeps the
+    state in the object.  Both run the step :func:`linear_observer` scans, so a loop over a record
     from ``initial_state`` reproduces it.  Changing ``F, B, C, L`` needs a new
     :func:`observer_online`.
 
     Attributes:
         obs: the :class:`LinearObserver`.
         initial_state: :class:`ObserverState` (``x0``, step 0).
-        state: the current state of :meth:`update`.
+        state: the current state of ``update``.
     """
 
     _none_u_is_zero = True  # as observer_step: no input means a zero input
