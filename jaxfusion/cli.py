@@ -1,11 +1,11 @@
 """The ``jaxfusion`` command line.
 
     jaxfusion simulate --scenario SIM2 --out DIR
-    jaxfusion study observers --scenario SIM1 --out DIR
+    jaxfusion study observers --scenario SIM1 [--size tiny|small|full] [--no-timing] --out DIR
     jaxfusion study covariance | em | calibration [--size tiny|small|full] --out DIR
     jaxfusion estimate --data FILE --observer OBS1 --out DIR
     jaxfusion calibrate --data FILE
-    jaxfusion demo --out DIR
+    jaxfusion demo [--size tiny|small|full] [--no-timing] --out DIR
 
 Errors in the input (a bad scenario name, a malformed data file, ...) print one line
 ``jaxfusion: error: ...`` and exit with status 2.  The CLI runs JAX in float64.
@@ -27,9 +27,9 @@ def _x64():
 def cmd_simulate(args) -> int:
     from .studies.simulation import format_summary, run_simulation
 
-    _, summary, files = run_simulation(args.scenario, seed=args.seed, out=args.out)
-    print(format_summary(summary))
-    for f in files:
+    r = run_simulation(args.scenario, seed=args.seed, out=args.out)
+    print(format_summary(r.summary))
+    for f in r.files:
         print(f"  wrote {f}")
     return 0
 
@@ -37,12 +37,12 @@ def cmd_simulate(args) -> int:
 def cmd_estimate(args) -> int:
     from .studies.estimate import estimate_from_file
 
-    s = estimate_from_file(args.data, args.observer, args.out, bias=args.bias)
-    line = f"{s['observer']} on {s['samples']} samples (Ts = {1000 * s['Ts']:.3f} ms)"
-    if "rmse_mm" in s:
-        line += f": TCP error vs measured rms {s['rmse_mm']:.3f} mm, max {s['max_mm']:.3f} mm"
+    r = estimate_from_file(args.data, args.observer, args.out, bias=args.bias)
+    line = f"{r.observer} on {r.samples} samples (Ts = {1000 * r.Ts:.3f} ms)"
+    if r.rmse_mm is not None:
+        line += f": TCP error vs measured rms {r.rmse_mm:.3f} mm, max {r.max_mm:.3f} mm"
     print(line)
-    for f in s["files"]:
+    for f in r.files:
         print(f"  wrote {f}")
     return 0
 
@@ -69,7 +69,7 @@ def cmd_demo(args) -> int:
     from .studies.report import run_demo
 
     t0 = time.time()
-    report = run_demo(args.out, size=args.size)
+    report = run_demo(args.out, size=args.size, timing=args.timing)
     print(f"demo finished in {time.time() - t0:.0f} s; report: {report}")
     return 0
 
@@ -101,11 +101,15 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--out", default=None, help="output folder (default out/<study>)")
     st.add_argument("--size", choices=("tiny", "small", "full"), default="small")
     st.add_argument("--seed", type=int, default=0)
+    st.add_argument("--no-timing", dest="timing", action="store_false",
+                    help="observers study: do not time the online steps")  # fmt: skip
     st.set_defaults(fn=cmd_study)
 
     d = sub.add_parser("demo", help="run the seed's studies at a modest size, write a report")
     d.add_argument("--out", default="demo_out")
     d.add_argument("--size", choices=("tiny", "small", "full"), default="small")
+    d.add_argument("--no-timing", dest="timing", action="store_false",
+                   help="do not time the observers' online steps")  # fmt: skip
     d.set_defaults(fn=cmd_demo)
     return p
 

@@ -6,6 +6,7 @@ from a constant-speed rotation of axis 1, rotation metrics, simulation and log f
     fit = cal.fit_orientation(rho_a, rho_s)            # R, kappa, rho0 (+ uncertainty)
     pos = cal.fit_position(robot, q, acc, omega, fit)  # l (+ covariance)
     cal.rotation_angle(R_nominal, fit.R)               # rad
+    dpos, dangle = cal.planar_from_sixaxis(nominal, mount)  # six-axis -> planar mount error
     result = cal.calibrate_from_file("log.csv"); print(cal.format_calibration(result))
 """
 
@@ -20,6 +21,10 @@ from .io import write_calibration_example as write_calibration_example
 from .orientation import OrientationFit as OrientationFit
 from .orientation import fit_orientation as fit_orientation
 from .orientation import orientation_residuals as orientation_residuals
+from .planar import LinkAxes as LinkAxes
+from .planar import link2_axes as link2_axes
+from .planar import planar_from_sixaxis as planar_from_sixaxis
+from .planar import sixaxis_from_planar as sixaxis_from_planar
 from .position import PositionFit as PositionFit
 from .position import axis1_speed as axis1_speed
 from .position import fit_position as fit_position

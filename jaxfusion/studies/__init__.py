@@ -1,7 +1,12 @@
-"""The seed's studies as functions returning data and writing tables and figures.
+"""The seed's studies as functions returning typed results, with tables and figures apart.
+
+Each study module (``observers``, ``covariance``, ``em``, ``calibration``, ``simulation``,
+``estimate``) computes and returns a NamedTuple; ``_tables`` renders the results as markdown
+and ``_figures`` draws them; ``_common`` holds what the studies share (the observers, the TCP
+error, simulated records, writing files).  No study imports another.
 
 ``STUDIES`` maps the CLI's ``jaxfusion study NAME`` to a runner ``fn(args) -> str`` (the text
-it prints); each runner is a thin wrapper over a study function that returns data.
+it prints); each runner is a thin wrapper over a study function.
 """
 
 from __future__ import annotations
@@ -9,37 +14,45 @@ from __future__ import annotations
 import os
 
 
+def _wrote(table: str, files) -> str:
+    return table + "\n\nwrote " + ", ".join(files)
+
+
 def _observers(args) -> str:
-    from .observers import format_table, observer_study
+    from ._tables import observers_table
+    from .observers import observer_study
     from .sizes import observer_path
 
     out = args.out or os.path.join("out", "observers", args.scenario.upper())
-    r = observer_study(args.scenario, out=out, seed=args.seed, path=observer_path(args.size))
-    return format_table(r) + "\n\nwrote " + ", ".join(r["files"])
+    r = observer_study(args.scenario, out=out, seed=args.seed, path=observer_path(args.size),
+                       timing=args.timing)  # fmt: skip
+    return _wrote(observers_table(r), r.files)
 
 
 def _covariance(args) -> str:
-    from .covariance import covariance_study, format_table
+    from ._tables import covariance_table
+    from .covariance import covariance_study
 
-    out = args.out or os.path.join("out", "covariance")
-    r = covariance_study(args.size, out=out, seed=args.seed)
-    return format_table(r) + "\n\nwrote " + ", ".join(r["files"])
+    r = covariance_study(args.size, out=args.out or os.path.join("out", "covariance"),
+                         seed=args.seed)  # fmt: skip
+    return _wrote(covariance_table(r), r.files)
 
 
 def _em(args) -> str:
-    from .em import em_study, format_table
+    from ._tables import em_table
+    from .em import em_study
 
-    out = args.out or os.path.join("out", "em")
-    r = em_study(args.size, out=out, seed=args.seed)
-    return format_table(r) + "\n\nwrote " + ", ".join(r["files"])
+    r = em_study(args.size, out=args.out or os.path.join("out", "em"), seed=args.seed)
+    return _wrote(em_table(r), r.files)
 
 
 def _calibration(args) -> str:
-    from .calibration import calibration_study, format_table
+    from ._tables import calibration_table
+    from .calibration import calibration_study
 
-    out = args.out or os.path.join("out", "calibration")
-    r = calibration_study(args.size, out=out, seed=args.seed)
-    return format_table(r) + "\n\nwrote " + ", ".join(r["files"])
+    r = calibration_study(args.size, out=args.out or os.path.join("out", "calibration"),
+                          seed=args.seed)  # fmt: skip
+    return _wrote(calibration_table(r), r.files)
 
 
 STUDIES = {

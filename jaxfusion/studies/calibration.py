@@ -35,59 +35,33 @@ reading of the same configuration (``static_acc``), which cancels the leak of th
 error into the centripetal signal.
 
 **Payoff: the TCP estimate.**  The planar two-link robot stands for the six-axis robot's axes
-2–3 with the wrist at zero (:math:`q_4 = q_5 = q_6 = 0`): planar joint 1 is axis 2, planar
-joint 2 is axis 3, and planar link 2 is the rigid body from axis 3 through the wrist to the
-TCP (here the flange origin, ``tool0``).  The correspondence of axes, all constant in flange
-coordinates while the wrist is at zero (:func:`link2_axes`):
-
-* the arm-plane normal :math:`n_p` — the joint-2 axis, signed so that a positive planar angle
-  is a right-handed turn about it (it turns the outward horizontal toward +z); for the
-  default robot :math:`n_p = -y_f` (= base :math:`-y`);
-* the link axis :math:`u` — from axis 3 to the TCP, projected into the arm plane; for the
-  default robot :math:`u = (-0.1319, 0, 0.9913)` in flange axes, i.e. flange :math:`z`
-  tilted 7.6° by the elbow offset :math:`a_3 = 0.175` m;
-* the link normal :math:`n = n_p\times u` (:math:`u` turned +90° toward +z), for the default
-  robot :math:`(-0.9913, 0, -0.1319)\approx -x_f`.
-
-A mounting error then maps onto the planar mount (``acc_pos`` = along link 2, along its
-normal; ``acc_angle``) as
-
-.. math::
-
-    \Delta\,{\rm acc\_pos} = \big(u\cdot\Delta p,\; n\cdot\Delta p\big), \qquad
-    \Delta\,{\rm acc\_angle} = n_p\cdot{\rm Log}\big(R\,R_0^T\big),
-
-with :math:`\Delta p = p - p_0` the position change in flange coordinates and
-:math:`R R_0^T` the rotation from the nominal to the actual sensor axes in flange axes
-(:func:`planar_from_sixaxis`).  The out-of-plane offset :math:`n_p\cdot\Delta p` and the
-tilts out of the plane have no planar counterpart and are dropped (first order for the
-rotation).  The inverse, :func:`sixaxis_from_planar`, is :math:`p = p_0 + \Delta a\,u +
-\Delta b\,n`, :math:`R = \exp([\Delta\varphi\,n_p]_\times) R_0` — an exact round trip for
-in-plane errors.  Only *errors* are mapped: the planar robot's nominal mount (1.20 m along the
-link, 5 cm off it) is not the seed's brackets, so absolute positions are not compared.
+2–3 with the wrist at zero; a six-axis mounting error maps onto the planar mount
+(``acc_pos``, ``acc_angle``) through the link-2 axes in flange coordinates
+(:mod:`jaxfusion.calibration.planar`: :func:`~jaxfusion.calibration.link2_axes`,
+:func:`~jaxfusion.calibration.planar_from_sixaxis`,
+:func:`~jaxfusion.calibration.sixaxis_from_planar`).
 
 The payoff scenario ``SIM3-cal`` is SIM3's accelerometer-model error (mount 1 cm along the
 link, −0.5 cm along its normal, 2° turned; :func:`jaxfusion.sim.sim3`).  Its first variant
 leaves out SIM3's motor-angle and accelerometer biases (the estimator has no bias states, so a
 bias adds the same uncompensated error to every run and blurs the comparison); the second
 keeps them (small/full only).  For each seed mounting as the nominal one, the six-axis sensor
-is mounted with the *same* in-plane error (:func:`sixaxis_from_planar`), calibrated as above,
-and the *estimated* mount is mapped back to the planar ``acc_pos``/``acc_angle``.  The EKF
+is mounted with the *same* in-plane error (:func:`~jaxfusion.calibration.sixaxis_from_planar`),
+calibrated as above, and the *estimated* mount is mapped back to the planar
+``acc_pos``/``acc_angle``.  The EKF
 (model 1, no bias states, default Q and R, DESIGN.md §5 OBS1) then runs on one SIM3-cal
 record with (a) the nominal mount, (b) each calibrated mount, (c) the true mount (the best
 case); the table reports the TCP RMSE [mm] on the evaluation part.
 
-**Implementation note.**  On a CPU with few cores jaxlib 0.10's batched LAPACK kernels can
+**Implementation note.**  On a CPU with few cores jaxlib's batched LAPACK kernels can
 deadlock when two of them run concurrently inside one executable (each waits on the intra-op
-thread pool the other occupies); a ``vmap`` of :func:`~jaxfusion.calibration.fit_position`
-(independent batched QR and SVD) hangs in about half the runs on a two-core machine.  The
-study therefore ``vmap`` s the simulations and the orientation fit (one chain of LAPACK calls)
-and fits the positions one experiment at a time.
+thread pool the other occupies), as a ``vmap`` of :func:`~jaxfusion.calibration.fit_position`
+(independent batched QR and SVD) does.  The study therefore ``vmap`` s the simulations and the
+orientation fit (one chain of LAPACK calls) and fits the positions one experiment at a time.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -99,37 +73,42 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from .._checks import as_array
-from .._types import Array, ArrayLike, Float
 from ..calibration import (
     AccelerometerErrors,
+    LinkAxes,
     fit_orientation,
     fit_position,
+    link2_axes,
     matrix_from_rotvec,
+    planar_from_sixaxis,
     rotation_angle,
     rotation_configs,
-    rotvec_from_matrix,
     seed_mounts,
     simulate_rotation,
     simulate_static,
+    sixaxis_from_planar,
     static_poses,
 )
 from ..models import nonlinear
 from ..robot.params import TwoLinkFlexible
-from ..robot.sixaxis import SensorMount, SixAxisDH, dh_transform
+from ..robot.sixaxis import SensorMount, SixAxisDH
 from ..sim import Scenario, SensorNoise, make_trajectory, sim3, simulate_jit
 from ..sim.trajectory import default_path
-from . import _plot
-from .covariance import tcp_rmse
+from ._common import tcp_rmse, write_json, write_text
+from ._figures import calibration_figures
+from ._tables import calibration_table
 from .sizes import check_size, short_path
 
 __all__ = [
     "SEED_RESULTS",
-    "LinkAxes",
+    "MountingResult",
+    "MonteCarloMounting",
+    "MonteCarlo",
+    "CalibratedMount",
+    "PayoffRun",
+    "Payoff",
+    "CalibrationStudyResult",
     "calibration_settings",
-    "link2_axes",
-    "planar_from_sixaxis",
-    "sixaxis_from_planar",
     "true_mounts",
     "calibration_study",
     "format_table",
@@ -150,6 +129,114 @@ SEED_RESULTS = {
 
 _DEVIATIONS = ("seed", "none")
 _AXIS_KEY = 20240611  # fixed: the (unknown) axes of the seed's mounting deviations
+
+
+class MountingResult(NamedTuple):
+    """One calibration (the seed's experiment) of mounting ``test`` (1..5).
+
+    Angles [deg]: the estimated rotation against the true and the nominal one; ``R`` ``(3, 3)``
+    and ``kappa`` the fitted orientation and scale.  Positions ``(3,)`` in flange coordinates
+    [cm]: the estimate ``l_cm``, ``err_cm = l̂ − l_true`` (and its norm), ``delta_cm = l̂ − l^M``,
+    the reported ``std_cm`` (residuals) and ``std_total_cm`` (with the orientation
+    uncertainty).  The nominal and true mounts and the seed's numbers for this mounting.
+    """
+
+    test: int
+    angle_true_deg: float
+    angle_nominal_deg: float
+    R: np.ndarray
+    kappa: float
+    l_cm: np.ndarray
+    err_cm: np.ndarray
+    err_norm_cm: float
+    delta_cm: np.ndarray
+    std_cm: np.ndarray
+    std_total_cm: np.ndarray
+    nominal_R: np.ndarray
+    nominal_p_cm: np.ndarray
+    true_R: np.ndarray
+    true_p_cm: np.ndarray
+    seed_angle_deg: float
+    seed_l_cm: tuple
+    seed_delta_cm: tuple
+    seed_std_cm: tuple
+
+
+class MonteCarloMounting(NamedTuple):
+    r"""Mean and std over the repetitions of mounting ``test`` 's orientation error [deg] and
+    position-error norm [cm], the empirical std of :math:`\hat l` ``(3,)`` beside the RMS of
+    the reported ``std_total`` ``(3,)`` [cm], and the position error with the static
+    reference (``fit_position(..., static_acc=...)``) [cm]."""
+
+    test: int
+    angle_true_deg_mean: float
+    angle_true_deg_std: float
+    err_norm_cm_mean: float
+    err_norm_cm_std: float
+    l_std_empirical_cm: np.ndarray
+    std_total_rms_cm: np.ndarray
+    static_ref_err_norm_cm_mean: float
+    static_ref_err_norm_cm_std: float
+
+
+class MonteCarlo(NamedTuple):
+    """``reps`` noise realisations per mounting: one :class:`MonteCarloMounting` each."""
+
+    reps: int
+    mountings: tuple[MonteCarloMounting, ...]
+
+
+class CalibratedMount(NamedTuple):
+    """The calibrated six-axis mount of payoff mounting ``test``, mapped to the planar mount
+    error (``dpos_mm`` ``(2,)`` along/normal to link 2, ``dangle_deg``) and its residual
+    against the true planar mount error."""
+
+    test: int
+    dpos_mm: np.ndarray
+    dangle_deg: float
+    residual_dpos_mm: np.ndarray
+    residual_dangle_deg: float
+
+
+class PayoffRun(NamedTuple):
+    """TCP RMSE [mm] of the EKF on one SIM3-cal record with the nominal mount, each
+    calibrated mount (one per mounting) and the true mount."""
+
+    scenario: str
+    biases: bool
+    samples: int
+    eval_samples: int
+    rmse_nominal_mm: float
+    rmse_calibrated_mm: tuple[float, ...]
+    rmse_true_mm: float
+
+
+class Payoff(NamedTuple):
+    """The payoff: the true planar mount error (``mount_dpos_mm`` ``(2,)``,
+    ``mount_dangle_deg``), the link-2 axes in flange coordinates, one
+    :class:`CalibratedMount` per mounting and one :class:`PayoffRun` per SIM3-cal variant."""
+
+    mount_dpos_mm: np.ndarray
+    mount_dangle_deg: float
+    link_axes: LinkAxes
+    calibrated: tuple[CalibratedMount, ...]
+    runs: tuple[PayoffRun, ...]
+
+
+class CalibrationStudyResult(NamedTuple):
+    """:func:`calibration_study`'s result: the settings (plain numbers), one
+    :class:`MountingResult` per mounting, the :class:`MonteCarlo` summary (``None`` at
+    ``reps = 1``), the :class:`Payoff`, the wall time of each stage [s] and the files."""
+
+    size: str
+    seed: int
+    mount_deviation: str
+    settings: dict
+    mountings: tuple[MountingResult, ...]
+    monte_carlo: MonteCarlo | None
+    payoff: Payoff
+    timing_s: dict
+    files: tuple[str, ...] = ()
 
 
 def calibration_settings(size: str) -> dict:
@@ -173,154 +260,6 @@ def calibration_settings(size: str) -> dict:
     if size == "small":
         return {**common, "reps": 20, "path": short_path(1.0, 3), "with_biases": True}
     return {**common, "reps": 200, "path": default_path(), "with_biases": True}
-
-
-# ----------------------------------------------------------------------------- the mapping
-
-
-class LinkAxes(NamedTuple):
-    """Planar link-2 axes in flange coordinates (:func:`link2_axes`), each ``(3,)``.
-
-    Fields: ``along`` (:math:`u`, axis 3 → TCP), ``normal`` (:math:`n = n_p\\times u`),
-    ``plane_normal`` (:math:`n_p`, the positive planar rotation axis), all unit vectors;
-    ``joint3`` the point on axis 3 in the arm plane [m] (flange coordinates)."""
-
-    along: Array
-    normal: Array
-    plane_normal: Array
-    joint3: Array
-
-
-def _frames(robot: SixAxisDH, q):
-    theta = q + robot.theta_offset
-    T = jnp.eye(4, dtype=theta.dtype)
-    out = []
-    for i in range(6):
-        T = T @ dh_transform(theta[i], robot.d[i], robot.a[i], robot.alpha[i])
-        out.append(T)
-    return out
-
-
-@jax.jit
-def _axes_geometry(robot, q6, tcp):
-    """Joint-2 and joint-3 axes, the point ``o_2`` on axis 3, the flange pose and the TCP at
-    ``q6``, and the sign test of the plane normal at ``q2 = q3 = 0`` (base frame)."""
-    T = _frames(robot, q6)
-    z1, z2, o2 = T[0][:3, 2], T[1][:3, 2], T[1][:3, 3]
-    Rf, pf = T[5][:3, :3], T[5][:3, 3]
-    t = pf + Rf @ tcp
-    # planar +x is the forward horizontal, axis 1 -> TCP at q2 = q3 = 0
-    Tz = _frames(robot, q6.at[1:3].set(0.0))
-    r_out = (Tz[5][:3, 3] + Tz[5][:3, :3] @ tcp).at[2].set(0.0)
-    ez = jnp.zeros(3, dtype=t.dtype).at[2].set(1.0)
-    return z1, z2, o2, Rf, pf, t, jnp.dot(Tz[0][:3, 2], jnp.cross(r_out, ez))
-
-
-def link2_axes(
-    robot: SixAxisDH | None = None,
-    tcp: Float[ArrayLike, "3"] = (0.0, 0.0, 0.0),
-    q: Float[ArrayLike, "3"] = (0.0, 0.0, 0.0),
-) -> LinkAxes:
-    r"""The planar robot's link-2 axes seen from the six-axis flange (module docstring).
-
-    With the wrist at zero the flange is rigid on the forearm (DH link 3), so in flange
-    coordinates these are constants.  From the DH frames at :math:`q = (q_{1..3}, 0, 0, 0)`:
-    joint 2 turns about :math:`z_1`, joint 3 about :math:`z_2` through :math:`o_2`;
-
-    .. math::
-
-        n_p = \pm R_f^T z_1 \ \text{(signed so that } n_p\times r_{out} \text{ points up)},
-        \quad u = \frac{\Pi(t - o_2)}{|\Pi(t - o_2)|}, \quad n = n_p\times u,
-
-    with :math:`t` the TCP, :math:`r_{out}` the horizontal direction from axis 1 to the TCP
-    at :math:`q_2 = q_3 = 0` (the planar +x: "forward" at the robot's zero pose) and
-    :math:`\Pi = I - n_pn_p^T`, all expressed in flange axes (:math:`R_f^T(\cdot - p_f)`).
-
-    Args:
-        robot: the DH table (default :class:`SixAxisDH`).  Axes 2 and 3 must be parallel.
-        tcp: ``(3,)`` the planar TCP in flange coordinates [m] (default the flange origin).
-        q: ``(3,)`` angles of axes 1–3 at which the axes are evaluated [rad]; the result does
-            not depend on them (the tests check this).
-
-    Returns:
-        :class:`LinkAxes`.
-
-    Raises:
-        ValueError: wrong shapes, axes 2 and 3 not parallel (no arm plane), or the TCP on
-            axis 1 at ``q2 = q3 = 0``.
-    """
-    robot = SixAxisDH() if robot is None else robot
-    tcp = as_array("tcp", tcp, shape=(3,)).astype(robot.a.dtype)
-    q3 = as_array("q", q, shape=(3,)).astype(robot.a.dtype)
-    q6 = jnp.concatenate([q3, jnp.zeros(3, dtype=q3.dtype)])
-    z1, z2, o2, Rf, pf, t, s = _axes_geometry(robot, q6, tcp)
-    if float(jnp.linalg.norm(jnp.cross(z1, z2))) > 1e-9:
-        raise ValueError("robot: axes 2 and 3 must be parallel for a planar arm (a, alpha)")
-    if abs(float(s)) < 1e-9:
-        raise ValueError("robot: the TCP lies on axis 1 at q2 = q3 = 0, so 'forward' is undefined")
-    npl = math.copysign(1.0, float(s)) * z1
-    d = t - o2
-    d = d - jnp.dot(d, npl) * npl
-    u = d / jnp.linalg.norm(d)
-    n = jnp.cross(npl, u)
-    to_f = lambda v: Rf.T @ v
-    return LinkAxes(along=to_f(u), normal=to_f(n), plane_normal=to_f(npl), joint3=Rf.T @ (o2 - pf))
-
-
-def planar_from_sixaxis(
-    nominal: SensorMount, mount: SensorMount, robot: SixAxisDH | None = None, *, axes=None
-) -> tuple[Float[Array, "2"], Float[Array, ""]]:
-    r"""Map a six-axis mount's deviation from ``nominal`` onto the planar robot's mount.
-
-    .. math::
-
-        \Delta{\rm acc\_pos} = (u\cdot\Delta p,\ n\cdot\Delta p), \quad
-        \Delta{\rm acc\_angle} = n_p\cdot{\rm Log}(R R_0^T), \qquad \Delta p = p - p_0,
-
-    (:func:`link2_axes`; out-of-plane parts dropped).  Add the result to a planar robot's
-    ``acc_pos`` and ``acc_angle``.
-
-    Args:
-        nominal: the nominal mount :math:`(R_0, p_0)` (flange frame).
-        mount: the actual or estimated mount :math:`(R, p)`.
-        robot: the DH table (default :class:`SixAxisDH`); ignored when ``axes`` is given.
-        axes: precomputed :class:`LinkAxes`.
-
-    Returns:
-        ``(dpos, dangle)``: ``(2,)`` [m] (along link 2, along its normal) and ``()`` [rad].
-    """
-    ax = link2_axes(robot) if axes is None else axes
-    dp = mount.p - nominal.p
-    dpos = jnp.stack([jnp.dot(ax.along, dp), jnp.dot(ax.normal, dp)])
-    dangle = jnp.dot(ax.plane_normal, rotvec_from_matrix(mount.R @ nominal.R.T))
-    return dpos, dangle
-
-
-def sixaxis_from_planar(
-    nominal: SensorMount,
-    dpos: Float[ArrayLike, "2"],
-    dangle: float,
-    robot: SixAxisDH | None = None,
-    *,
-    axes=None,
-) -> SensorMount:
-    r"""The six-axis mount that deviates from ``nominal`` by a planar mount error:
-    :math:`p = p_0 + \Delta a\,u + \Delta b\,n`, :math:`R = \exp([\Delta\varphi\,n_p]_\times)
-    R_0` (inverse of :func:`planar_from_sixaxis`).
-
-    Args:
-        nominal: the nominal mount.
-        dpos: ``(2,)`` change of ``acc_pos`` [m] (along link 2, along its normal).
-        dangle: change of ``acc_angle`` [rad].
-        robot: the DH table (default :class:`SixAxisDH`); ignored when ``axes`` is given.
-        axes: precomputed :class:`LinkAxes`.
-    """
-    ax = link2_axes(robot) if axes is None else axes
-    dpos = as_array("dpos", dpos, shape=(2,)).astype(nominal.p.dtype)
-    dangle = as_array("dangle", dangle, shape=()).astype(nominal.p.dtype)
-    p = nominal.p + dpos[0] * ax.along + dpos[1] * ax.normal
-    R = matrix_from_rotvec(dangle * ax.plane_normal) @ nominal.R
-    return SensorMount(R=R, p=p)
 
 
 def true_mounts(mount_deviation: str = "seed") -> tuple[SensorMount, ...]:
@@ -409,8 +348,53 @@ def _position_fits(robot, st, ro, orient, mounts_idx, reps, static_ref, bar):
     return fits, fits_ref
 
 
-def _vec(x, scale=1.0):
-    return [float(v) * scale for v in np.asarray(x).reshape(-1)]
+def _np(x, scale=1.0) -> np.ndarray:
+    return scale * np.asarray(x, dtype=np.float64)
+
+
+def _mounting(i, nom, tru, o, p) -> MountingResult:
+    return MountingResult(
+        test=i + 1,
+        angle_true_deg=float(np.degrees(rotation_angle(tru.R, o.R))),
+        angle_nominal_deg=float(np.degrees(rotation_angle(nom.R, o.R))),
+        R=_np(o.R),
+        kappa=float(o.kappa),
+        l_cm=_np(p.l, 100),
+        err_cm=_np(p.l - tru.p, 100),
+        err_norm_cm=float(100 * jnp.linalg.norm(p.l - tru.p)),
+        delta_cm=_np(p.l - nom.p, 100),
+        std_cm=_np(p.std, 100),
+        std_total_cm=_np(p.std_total, 100),
+        nominal_R=_np(nom.R),
+        nominal_p_cm=_np(nom.p, 100),
+        true_R=_np(tru.R),
+        true_p_cm=_np(tru.p, 100),
+        seed_angle_deg=SEED_RESULTS["angle_deg"][i],
+        seed_l_cm=SEED_RESULTS["l_cm"][i],
+        seed_delta_cm=SEED_RESULTS["delta_cm"][i],
+        seed_std_cm=SEED_RESULTS["std_cm"][i],
+    )
+
+
+def _monte_carlo(i, tru, orient, fits, fits_ref, reps) -> MonteCarloMounting:
+    Ri = orient.R[i]
+    ang = np.degrees(np.asarray(rotation_angle(jnp.broadcast_to(tru.R, Ri.shape), Ri)))
+    L = np.stack([np.asarray(fits[i, r].l) for r in range(reps)])
+    S = np.stack([np.asarray(fits[i, r].std_total) for r in range(reps)])
+    e = 100 * np.linalg.norm(L - np.asarray(tru.p), axis=1)
+    Lr = np.stack([np.asarray(fits_ref[i, r].l) for r in range(reps)])
+    er = 100 * np.linalg.norm(Lr - np.asarray(tru.p), axis=1)
+    return MonteCarloMounting(
+        test=i + 1,
+        angle_true_deg_mean=float(ang.mean()),
+        angle_true_deg_std=float(ang.std(ddof=1)),
+        err_norm_cm_mean=float(e.mean()),
+        err_norm_cm_std=float(e.std(ddof=1)),
+        l_std_empirical_cm=100 * L.std(0, ddof=1),
+        std_total_rms_cm=100 * np.sqrt(np.mean(S**2, 0)),
+        static_ref_err_norm_cm_mean=float(er.mean()),
+        static_ref_err_norm_cm_std=float(er.std(ddof=1)),
+    )
 
 
 # ----------------------------------------------------------------------------- payoff
@@ -455,7 +439,7 @@ def calibration_study(
     progress: bool = True,
     *,
     mount_deviation: str = "seed",
-) -> dict:
+) -> CalibrationStudyResult:
     r"""Calibrate the seed's five mountings in simulation and measure the payoff (module
     docstring).
 
@@ -470,16 +454,7 @@ def calibration_study(
             ``"none"`` (:func:`true_mounts`).
 
     Returns:
-        dict with ``size``, ``seed``, ``mount_deviation``, ``settings`` (plain numbers),
-        ``mountings`` (five dicts, one calibration each — the seed's experiment: angles in
-        degrees, positions in cm, ``err_cm = l̂ − l_true``, ``delta_cm = l̂ − l^M``, ``std_cm``,
-        ``std_total_cm``, the nominal and true mounts and the seed's numbers under ``seed``),
-        ``monte_carlo`` (``None`` at ``reps = 1``; else per mounting the mean and std over the
-        repetitions of the orientation error [deg] and position-error norm [cm], the empirical
-        std of :math:`\hat l` beside the RMS of ``std_total`` [cm], and the position error with
-        the static reference), ``payoff`` (the mapped mount error and, per SIM3-cal variant,
-        the TCP RMSE [mm] with the nominal, each calibrated, and the true mount), ``timing_s``
-        and, with ``out``, ``files``.
+        :class:`CalibrationStudyResult`.
 
     Raises:
         ValueError: unknown ``size`` or ``mount_deviation``.
@@ -520,62 +495,24 @@ def calibration_study(
 
     t0 = time.perf_counter()
     stages.set_postfix_str("fit positions")
-    table_idx = list(range(len(true6)))
     n_fit = len(true6) * reps + len(pay6)
     with tqdm(total=n_fit, desc="position fits", disable=not progress, leave=False) as bar:
-        fits, fits_ref = _position_fits(robot6, st, ro, orient, table_idx, reps, reps > 1, bar)
+        fits, fits_ref = _position_fits(
+            robot6, st, ro, orient, range(len(true6)), reps, reps > 1, bar
+        )
         pay_fits, _ = _position_fits(robot6, st, ro, orient, range(len(true6), M), 1, False, bar)
     timing["position_fits"] = time.perf_counter() - t0
     stages.update(1)
 
-    mountings = []
-    for i, (nom, tru) in enumerate(zip(nominal6, true6, strict=True)):
-        o, p = _take(orient, i, 0), fits[i, 0]
-        mountings.append(
-            {
-                "test": i + 1,
-                "angle_true_deg": float(np.degrees(rotation_angle(tru.R, o.R))),
-                "angle_nominal_deg": float(np.degrees(rotation_angle(nom.R, o.R))),
-                "R": np.asarray(o.R).tolist(),
-                "kappa": float(o.kappa),
-                "l_cm": _vec(p.l, 100),
-                "err_cm": _vec(p.l - tru.p, 100),
-                "err_norm_cm": float(100 * jnp.linalg.norm(p.l - tru.p)),
-                "delta_cm": _vec(p.l - nom.p, 100),
-                "std_cm": _vec(p.std, 100),
-                "std_total_cm": _vec(p.std_total, 100),
-                "nominal": {"R": np.asarray(nom.R).tolist(), "p_cm": _vec(nom.p, 100)},
-                "true": {"R": np.asarray(tru.R).tolist(), "p_cm": _vec(tru.p, 100)},
-                "seed": {
-                    k: (v[i] if k == "angle_deg" else list(v[i])) for k, v in SEED_RESULTS.items()
-                },
-            }
-        )
-
+    mountings = tuple(
+        _mounting(i, nom, tru, _take(orient, i, 0), fits[i, 0])
+        for i, (nom, tru) in enumerate(zip(nominal6, true6, strict=True))
+    )
     monte_carlo = None
     if reps > 1:
-        monte_carlo = {"reps": reps, "mountings": []}
-        for i, tru in enumerate(true6):
-            Ri = orient.R[i]
-            ang = np.degrees(np.asarray(rotation_angle(jnp.broadcast_to(tru.R, Ri.shape), Ri)))
-            L = np.stack([np.asarray(fits[i, r].l) for r in range(reps)])
-            S = np.stack([np.asarray(fits[i, r].std_total) for r in range(reps)])
-            e = 100 * np.linalg.norm(L - np.asarray(tru.p), axis=1)
-            Lr = np.stack([np.asarray(fits_ref[i, r].l) for r in range(reps)])
-            er = 100 * np.linalg.norm(Lr - np.asarray(tru.p), axis=1)
-            monte_carlo["mountings"].append(
-                {
-                    "test": i + 1,
-                    "angle_true_deg_mean": float(ang.mean()),
-                    "angle_true_deg_std": float(ang.std(ddof=1)),
-                    "err_norm_cm_mean": float(e.mean()),
-                    "err_norm_cm_std": float(e.std(ddof=1)),
-                    "l_std_empirical_cm": _vec(L.std(0, ddof=1), 100),
-                    "std_total_rms_cm": _vec(np.sqrt(np.mean(S**2, 0)), 100),
-                    "static_ref_err_norm_cm_mean": float(er.mean()),
-                    "static_ref_err_norm_cm_std": float(er.std(ddof=1)),
-                }
-            )
+        monte_carlo = MonteCarlo(reps, tuple(
+            _monte_carlo(i, tru, orient, fits, fits_ref, reps) for i, tru in enumerate(true6)
+        ))  # fmt: skip
 
     # payoff: map each estimated mount back to the planar robot, run the EKF
     t0 = time.perf_counter()
@@ -584,16 +521,11 @@ def calibration_study(
     for j, nom in enumerate(nominal6):
         i = len(true6) + j
         est = SensorMount(R=_take(orient, i, 0).R, p=pay_fits[i, 0].l)
-        dpos, dangle = planar_from_sixaxis(nom, est, axes=axes)
-        calibrated.append((dpos, dangle))
+        calibrated.append(planar_from_sixaxis(nom, est, axes=axes))
     traj = make_trajectory(nominal2, variants[0][2].Ts, cfg["path"])
     runs = []
-    jobs = tqdm(
-        total=len(variants) * (len(calibrated) + 2),
-        desc="payoff EKF",
-        disable=not progress,
-        leave=False,
-    )
+    jobs = tqdm(total=len(variants) * (len(calibrated) + 2), desc="payoff EKF",
+                disable=not progress, leave=False)  # fmt: skip
     for name, biased, sc in variants:
         log = simulate_jit(sc, traj, key_sim)
         rmse_nominal = _ekf_rmse(nominal2, sc, traj, log)
@@ -605,230 +537,61 @@ def calibration_study(
         rmse_true = _ekf_rmse(_planar(nominal2, dpos3, dangle3), sc, traj, log)
         jobs.update(1)
         runs.append(
-            {
-                "scenario": name,
-                "biases": biased,
-                "samples": int(log.t.shape[0]),
-                "eval_samples": int(np.asarray(log.eval_mask).sum()),
-                "rmse_mm": {"nominal": rmse_nominal, "calibrated": rmse_cal, "true": rmse_true},
-            }
+            PayoffRun(
+                scenario=name,
+                biases=biased,
+                samples=int(log.t.shape[0]),
+                eval_samples=int(np.asarray(log.eval_mask).sum()),
+                rmse_nominal_mm=rmse_nominal,
+                rmse_calibrated_mm=tuple(rmse_cal),
+                rmse_true_mm=rmse_true,
+            )
         )
     jobs.close()
     timing["payoff"] = time.perf_counter() - t0
     stages.update(1)
     stages.close()
 
-    payoff = {
-        "mount_error": {"dpos_mm": _vec(dpos3, 1000), "dangle_deg": float(np.degrees(dangle3))},
-        "link_axes_flange": {k: _vec(v) for k, v in axes._asdict().items()},
-        "calibrated": [
-            {
-                "test": j + 1,
-                "dpos_mm": _vec(dp, 1000),
-                "dangle_deg": float(np.degrees(da)),
-                "residual_dpos_mm": _vec(dp - dpos3, 1000),
-                "residual_dangle_deg": float(np.degrees(da - dangle3)),
-            }
+    payoff = Payoff(
+        mount_dpos_mm=_np(dpos3, 1000),
+        mount_dangle_deg=float(np.degrees(dangle3)),
+        link_axes=LinkAxes(*(_np(v) for v in axes)),
+        calibrated=tuple(
+            CalibratedMount(
+                test=j + 1,
+                dpos_mm=_np(dp, 1000),
+                dangle_deg=float(np.degrees(da)),
+                residual_dpos_mm=_np(dp - dpos3, 1000),
+                residual_dangle_deg=float(np.degrees(da - dangle3)),
+            )
             for j, (dp, da) in enumerate(calibrated)
-        ],
-        "runs": runs,
-    }
+        ),
+        runs=tuple(runs),
+    )
     settings = {k: v for k, v in cfg.items() if k != "path"}
     settings.update(
         path_points=np.asarray(cfg["path"].points).tolist(),
         errors={
             "scale": float(errors.scale),
-            "bias": _vec(errors.bias),
+            "bias": np.asarray(errors.bias).tolist(),
             "noise_std": float(errors.noise_std),
         },
     )
-    result = {
-        "size": size,
-        "seed": int(seed),
-        "mount_deviation": mount_deviation,
-        "settings": settings,
-        "mountings": mountings,
-        "monte_carlo": monte_carlo,
-        "payoff": payoff,
-        "timing_s": timing,
-    }
+    result = CalibrationStudyResult(
+        size, int(seed), mount_deviation, settings, mountings, monte_carlo, payoff, timing
+    )
     if out is not None:
-        result["files"] = _write(result, out)
+        result = result._replace(files=_write(result, out))
     return result
 
 
-# ----------------------------------------------------------------------------- output
+format_table = calibration_table
 
 
-def _f3(v, fmt="{:+.1f}") -> str:
-    return "(" + ", ".join(fmt.format(x) for x in v) + ")"
-
-
-def format_table(result: dict) -> str:
-    """The study's tables (markdown): orientation and position per mounting with the seed's
-    numbers beside them, the Monte Carlo summary (when ``reps > 1``) and the payoff.
-
-    Args:
-        result: the dict returned by :func:`calibration_study`.
-    """
-    ms = result["mountings"]
-    dev = (
-        "off the nominal by the seed's numbers"
-        if result["mount_deviation"] == "seed"
-        else "nominal"
-    )
-    lines = [
-        f"Accelerometer calibration, five mountings (size {result['size']}, seed "
-        f"{result['seed']}, true mountings {dev})",
-        "",
-        "Orientation: angle between rotations (quaternion angle) [deg]",
-        "",
-        "| test | error vs truth | vs nominal | seed (vs nominal) | kappa |",
-        "|---|---|---|---|---|",
+def _write(result: CalibrationStudyResult, out: str) -> tuple[str, ...]:
+    data = {k: v for k, v in result._asdict().items() if k != "files"}
+    files = [
+        write_text(os.path.join(out, "calibration.md"), format_table(result) + "\n"),
+        write_json(os.path.join(out, "calibration.json"), data),
     ]
-    for m in ms:
-        lines.append(
-            f"| {m['test']} | {m['angle_true_deg']:.3f} | {m['angle_nominal_deg']:.2f} | "
-            f"{m['seed']['angle_deg']:.1f} | {m['kappa']:.4f} |"
-        )
-    lines += [
-        "",
-        "Position in the flange frame [cm]: estimate, error vs truth, difference from the "
-        "nominal l^M, std (residuals) and std_total (with the orientation uncertainty)",
-        "",
-        "| test | l̂ | l̂ − l_true | l̂ − l^M | std | std_total | seed l̂ | seed Δ = l̂ − l^M "
-        "| seed std |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for m in ms:
-        s = m["seed"]
-        lines.append(
-            f"| {m['test']} | {_f3(m['l_cm'])} | {_f3(m['err_cm'], '{:+.2f}')} | "
-            f"{_f3(m['delta_cm'])} | {_f3(m['std_cm'], '{:.2f}')} | "
-            f"{_f3(m['std_total_cm'], '{:.2f}')} | {_f3(s['l_cm'])} | {_f3(s['delta_cm'])} | "
-            f"{_f3(s['std_cm'], '{:.1f}')} |"
-        )
-    mc = result["monte_carlo"]
-    if mc is not None:
-        lines += [
-            "",
-            f"Monte Carlo over {mc['reps']} noise realisations (mean ± std; std of l̂ across "
-            "repetitions beside the RMS of the reported std_total) [deg, cm]",
-            "",
-            "| test | orientation error | position error ‖l̂ − l_true‖ | empirical std of l̂ "
-            "| RMS std_total | position error, static reference |",
-            "|---|---|---|---|---|---|",
-        ]
-        for m in mc["mountings"]:
-            lines.append(
-                f"| {m['test']} | {m['angle_true_deg_mean']:.3f} ± {m['angle_true_deg_std']:.3f}"
-                f" | {m['err_norm_cm_mean']:.2f} ± {m['err_norm_cm_std']:.2f} | "
-                f"{_f3(m['l_std_empirical_cm'], '{:.2f}')} | "
-                f"{_f3(m['std_total_rms_cm'], '{:.2f}')} | "
-                f"{m['static_ref_err_norm_cm_mean']:.2f} ± {m['static_ref_err_norm_cm_std']:.2f} |"
-            )
-    p = result["payoff"]
-    me = p["mount_error"]
-    lines += [
-        "",
-        f"Payoff: TCP RMSE [mm] of the EKF (model 1, no bias states) on SIM3-cal (mount error "
-        f"{_f3(me['dpos_mm'])} mm along/normal to link 2, {me['dangle_deg']:.1f} deg), "
-        "with the nominal, the calibrated (one per mounting) and the true mount",
-        "",
-        "| scenario | nominal | "
-        + " | ".join(f"calibrated {c['test']}" for c in p["calibrated"])
-        + " | true |",
-        "|---" * (len(p["calibrated"]) + 3) + "|",
-    ]
-    for r in p["runs"]:
-        x = r["rmse_mm"]
-        lines.append(
-            f"| {r['scenario']} | {x['nominal']:.4f} | "
-            + " | ".join(f"{v:.4f}" for v in x["calibrated"])
-            + f" | {x['true']:.4f} |"
-        )
-    lines += [
-        "",
-        "Residual planar mount error after calibration (calibrated − true) [mm, deg]",
-        "",
-        "| mounting | " + " | ".join(str(c["test"]) for c in p["calibrated"]) + " |",
-        "|---" * (len(p["calibrated"]) + 1) + "|",
-        "| acc_pos | "
-        + " | ".join(_f3(c["residual_dpos_mm"], "{:+.2f}") for c in p["calibrated"])
-        + " |",
-        "| acc_angle | "
-        + " | ".join(f"{c['residual_dangle_deg']:+.3f}" for c in p["calibrated"])
-        + " |",
-    ]
-    return "\n".join(lines)
-
-
-def _write(result: dict, out: str) -> list[str]:
-    os.makedirs(out, exist_ok=True)
-    files = []
-    md = os.path.join(out, "calibration.md")
-    with open(md, "w", encoding="utf-8") as fh:
-        fh.write(format_table(result) + "\n")
-    files.append(md)
-    js = os.path.join(out, "calibration.json")
-    with open(js, "w", encoding="utf-8") as fh:
-        json.dump({k: v for k, v in result.items() if k != "files"}, fh, indent=2)
-    files.append(js)
-
-    ms, mc = result["mountings"], result["monte_carlo"]
-    tests = np.array([m["test"] for m in ms])
-    fig, (ax1, ax2) = _plot.subplots(1, 2, figsize=(11, 4))
-    w = 0.27
-    seed_ang = [m["seed"]["angle_deg"] for m in ms]
-    ang_nom = [m["angle_nominal_deg"] for m in ms]
-    std_norm = [float(np.linalg.norm(m["std_total_cm"])) for m in ms]
-    if mc is not None:
-        mm = mc["mountings"]
-        ang, ang_e = [m["angle_true_deg_mean"] for m in mm], [m["angle_true_deg_std"] for m in mm]
-        pos, pos_e = [m["err_norm_cm_mean"] for m in mm], [m["err_norm_cm_std"] for m in mm]
-        lab = f"mean ± std of {mc['reps']} runs"
-    else:
-        ang, ang_e = [m["angle_true_deg"] for m in ms], None
-        pos, pos_e = [m["err_norm_cm"] for m in ms], None
-        lab = "one run"
-    ax1.bar(tests - w, ang, w, yerr=ang_e, capsize=3, label=f"vs truth ({lab})")
-    ax1.bar(tests, ang_nom, w, label="vs nominal (simulated)")
-    ax1.bar(tests + w, seed_ang, w, label="seed, vs nominal")
-    ax1.set_yscale("log")
-    ax1.set_ylim(top=60 * max(max(seed_ang), max(ang_nom)))
-    ax1.set_xlabel("mounting (test)")
-    ax1.set_ylabel("orientation error [deg]")
-    ax1.set_title("Orientation")
-    ax1.legend(fontsize=8, loc="upper left", ncol=2)
-    ax1.grid(True, which="both", axis="y", alpha=0.3)
-    seed_d = [float(np.linalg.norm(m["seed"]["delta_cm"])) for m in ms]
-    d_nom = [float(np.linalg.norm(m["delta_cm"])) for m in ms]
-    ax2.bar(tests - w, pos, w, yerr=pos_e, capsize=3, label=f"|l̂ − l_true| ({lab})")
-    ax2.plot(tests - w, std_norm, "k_", ms=14, mew=2, label="|std_total| (expected size)")
-    ax2.bar(tests, d_nom, w, label="|l̂ − l^M| (simulated)")
-    ax2.bar(tests + w, seed_d, w, label="seed |Δ| = |l̂ − l^M|")
-    ax2.set_ylim(top=1.6 * max(max(seed_d), max(d_nom)))
-    ax2.set_xlabel("mounting (test)")
-    ax2.set_ylabel("position error [cm]")
-    ax2.set_title("Position")
-    ax2.legend(fontsize=8, loc="upper left", ncol=2)
-    ax2.grid(True, axis="y", alpha=0.3)
-    files.append(_plot.save(fig, os.path.join(out, "calibration_errors.png")))
-
-    p = result["payoff"]
-    runs = p["runs"]
-    labels = ["nominal"] + [f"cal. {c['test']}" for c in p["calibrated"]] + ["true"]
-    fig, ax = _plot.subplots(figsize=(7.5, 3.8))
-    x = np.arange(len(labels))
-    wb = 0.8 / len(runs)
-    for k, r in enumerate(runs):
-        v = [r["rmse_mm"]["nominal"], *r["rmse_mm"]["calibrated"], r["rmse_mm"]["true"]]
-        ax.bar(x + (k - (len(runs) - 1) / 2) * wb, v, wb, label=r["scenario"])
-    ax.set_xticks(x, labels)
-    ax.set_yscale("log")
-    ax.set_ylabel("TCP RMSE [mm]")
-    ax.set_title("EKF (model 1) with the nominal, calibrated and true accelerometer mount")
-    ax.grid(True, which="both", axis="y", alpha=0.3)
-    ax.legend(fontsize=8)
-    files.append(_plot.save(fig, os.path.join(out, "calibration_payoff.png")))
-    return files
+    return tuple(files + calibration_figures(result, out))

@@ -3,30 +3,46 @@
 from __future__ import annotations
 
 import os
+from typing import NamedTuple
 
 import numpy as np
 
 from .. import io as jio
 from ..models import tcp_from_states
 from ..robot.params import TwoLinkFlexible
-from . import _plot
-from .observers import OBSERVERS, available_observers, run_observer
+from ._common import observer_spec, run_observer
+from ._figures import estimate_figure
+
+__all__ = ["EstimateResult", "estimate_from_file"]
+
+
+class EstimateResult(NamedTuple):
+    """:func:`estimate_from_file`'s result: the estimated TCP ``(N, 2)`` [m] at the log's
+    times ``t`` ``(N,)``; when the log has a measured TCP, the RMS and max of the error on its
+    evaluation part [mm] (else ``None``); the files written."""
+
+    observer: str
+    samples: int
+    Ts: float
+    t: np.ndarray
+    tcp: np.ndarray
+    rmse_mm: float | None
+    max_mm: float | None
+    files: tuple[str, ...]
 
 
 def estimate_from_file(
     data: str, observer: str = "OBS1", out: str = "out/estimate", bias: bool = False, robot=None
-):
+) -> EstimateResult:
     """Estimate the TCP from the log in ``data`` with ``observer`` (``OBS1`` .. ``OBS6``).
 
     Writes ``out/tcp_estimate.csv`` (columns ``t, tcp_x, tcp_z``) and ``out/tcp_estimate.png``;
-    when the log has a measured TCP the figure and the returned summary compare with it.
+    when the log has a measured TCP the figure and the result compare with it.
+
+    Raises:
+        ValueError: unknown ``observer``; the log lacks what the observer's model needs.
     """
-    specs = {s.name: s for s in OBSERVERS}
-    if observer.upper() not in specs:
-        raise ValueError(f"observer must be one of {sorted(specs)}, got {observer!r}")
-    spec = specs[observer.upper()]
-    if spec not in available_observers():
-        raise ValueError(f"observer {spec.name} ({spec.label}) is not available in this version")
+    spec = observer_spec(observer)
     rec = jio.read_log(data)
     if spec.model == "linear_dynamics" and rec.jerk_ref is None:
         raise ValueError(f"{data}: observer {spec.name} needs the columns 'qref1', 'qref2'")
@@ -43,28 +59,14 @@ def estimate_from_file(
     p = np.asarray(tcp_from_states(robot, xs))
     os.makedirs(out, exist_ok=True)
     csv = os.path.join(out, "tcp_estimate.csv")
-    np.savetxt(
-        csv,
-        np.column_stack([rec.t, p]),
-        delimiter=",",
-        header="t,tcp_x,tcp_z",
-        comments="",
-        fmt="%.10g",
-    )
-    summary = {"observer": spec.name, "samples": int(rec.t.shape[0]), "Ts": Ts}
-    fig, ax = _plot.new_figure()
-    ax.plot(1000 * p[:, 0], 1000 * p[:, 1], lw=1.2, label=f"{spec.name} estimate")
+    np.savetxt(csv, np.column_stack([rec.t, p]), delimiter=",", header="t,tcp_x,tcp_z",
+               comments="", fmt="%.10g")  # fmt: skip
+    rmse = emax = None
     if rec.tcp is not None:
         e = 1000 * np.linalg.norm(p - rec.tcp, axis=1)
         m = rec.eval_mask & np.isfinite(e)  # NaN in tcp_x/tcp_z: the tracker lost the target
         if m.any():
-            summary.update(rmse_mm=float(np.sqrt(np.mean(e[m] ** 2))), max_mm=float(e[m].max()))
-        ax.plot(1000 * rec.tcp[:, 0], 1000 * rec.tcp[:, 1], "k--", lw=1, label="measured TCP")
-    ax.set_xlabel("x [mm]")
-    ax.set_ylabel("z [mm]")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    ax.legend()
-    png = _plot.save(fig, os.path.join(out, "tcp_estimate.png"))
-    summary["files"] = [csv, png]
-    return summary
+            rmse, emax = float(np.sqrt(np.mean(e[m] ** 2))), float(e[m].max())
+    png = estimate_figure(spec.name, p, rec.tcp, os.path.join(out, "tcp_estimate.png"))
+    t = np.asarray(rec.t)
+    return EstimateResult(spec.name, int(t.shape[0]), float(Ts), t, p, rmse, emax, (csv, png))

@@ -6,10 +6,18 @@ hand), so it stays true when the models or filters change.
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import time
 
+import numpy as np
+
+from ._tables import (
+    calibration_table,
+    covariance_table,
+    em_table,
+    observers_table,
+    simulation_summary,
+)
 from .sizes import check_size, observer_path
 
 
@@ -20,54 +28,53 @@ def _rel(out, path):
 def _observer_discussion(results) -> list[str]:
     lines = []
     for r in results:
-        rows = [x for x in r["rows"] if x["rmse_mm"] is not None]
-        base = r["baseline"]["rmse_mm"]
-        best = min(rows, key=lambda x: x["rmse_mm"])
+        rows = [x for x in r.rows if x.rmse_mm is not None]
+        base = r.baseline_rmse_mm
+        best = min(rows, key=lambda x: x.rmse_mm)
         lines.append(
-            f"- **{r['scenario']}**: the motor-angle baseline has {base:.3f} mm RMSE; the best "
-            f"observer is {best['observer']} ({best['label']}, bias states "
-            f"{'on' if best['bias'] else 'off'}) with {best['rmse_mm']:.4f} mm "
-            f"({base / max(best['rmse_mm'], 1e-12):.0f}× lower)."
+            f"- **{r.scenario}**: the motor-angle baseline has {base:.3f} mm RMSE; the best "
+            f"observer is {best.observer} ({best.label}, bias states "
+            f"{'on' if best.bias else 'off'}) with {best.rmse_mm:.4f} mm "
+            f"({base / max(best.rmse_mm, 1e-12):.0f}× lower)."
         )
         by = {}
         for x in rows:
-            by.setdefault(x["observer"], {})[x["bias"]] = x
-        helped = [o for o, d in by.items() if True in d and False in d and
-                  d[True]["rmse_mm"] < d[False]["rmse_mm"]]  # fmt: skip
-        hurt = [o for o, d in by.items() if True in d and False in d and
-                d[True]["rmse_mm"] >= d[False]["rmse_mm"]]  # fmt: skip
+            by.setdefault(x.observer, {})[x.bias] = x
+        both = {o: d for o, d in by.items() if True in d and False in d}
+        helped = [o for o, d in both.items() if d[True].rmse_mm < d[False].rmse_mm]
+        hurt = [o for o, d in both.items() if d[True].rmse_mm >= d[False].rmse_mm]
         if helped or hurt:
             lines.append(
                 f"  Bias states lower the error for {', '.join(helped) or 'no observer'} and "
                 f"raise it for {', '.join(hurt) or 'no observer'}."
             )
-        peaks = [(x["observer"], x["bias"], x["max_mm"] / max(x["rmse_mm"], 1e-12)) for x in rows]
+        peaks = [(x.observer, x.bias, x.max_mm / max(x.rmse_mm, 1e-12)) for x in rows]
         o, b, ratio = max(peaks, key=lambda p: p[2])
         lines.append(
             f"  The largest max/RMSE ratio — the error concentrated in short peaks, typically "
             f"overshoot at the corners — is {ratio:.1f} for {o} (bias {'on' if b else 'off'})."
         )
-        slow = [x for x in rows if x["realtime_factor"] is not None and x["realtime_factor"] < 1]
+        slow = [x for x in rows if x.realtime_factor is not None and x.realtime_factor < 1]
         if slow:
             lines.append(
-                "  Slower than real time at Ts = 0.5 ms: "
-                + ", ".join(f"{x['observer']} ({x['us_per_step']:.0f} µs)" for x in slow)
+                f"  Slower than real time at Ts = {1000 * r.Ts:.1f} ms: "
+                + ", ".join(f"{x.observer} ({x.us_per_step:.0f} µs)" for x in slow)
                 + "."
             )
         else:
-            timed = [x for x in rows if x["us_per_step"] is not None]
+            timed = [x for x in rows if x.us_per_step is not None]
             if timed:
-                worst = max(timed, key=lambda x: x["us_per_step"])
+                worst = max(timed, key=lambda x: x.us_per_step)
                 lines.append(
                     f"  Every online observer runs faster than real time; the slowest step is "
-                    f"{worst['observer']} at {worst['us_per_step']:.1f} µs "
-                    f"({worst['realtime_factor']:.1f}× real time)."
+                    f"{worst.observer} at {worst.us_per_step:.1f} µs "
+                    f"({worst.realtime_factor:.1f}× real time)."
                 )
     return lines
 
 
 def _cov_discussion(result) -> list[str]:
-    t = result["table"]
+    t = result.table
     lines = []
     for s, row in t.items():
         best = min(row, key=row.get)
@@ -91,28 +98,38 @@ def _cov_discussion(result) -> list[str]:
 
 
 def _em_discussion(result) -> list[str]:
-    s = result["summary"]
-    best = min(s, key=lambda k: s[k]["rmse_mm_median"])
-    lines = [f"- Lowest median TCP error: {best} ({s[best]['rmse_mm_median']:.4f} mm)."]
-    for k, v in s.items():
+    ms = result.methods
+    med = {k: float(np.median(m.rmse_mm)) for k, m in ms.items()}
+    best = min(med, key=med.get)
+    lines = [f"- Lowest median TCP error: {best} ({med[best]:.4f} mm)."]
+    for k, m in ms.items():
+        ll = m.final_log_likelihood
         lines.append(
-            f"- {k}: final log10-Q spread {v['log10_Q_spread']:.3f} (starts: "
-            f"{result['start_log10_spread']:.2f}), final log-likelihood spread "
-            f"{v['final_ll_range']:.2f}."
+            f"- {k}: final log10-Q spread {m.log10_Q_spread:.3f} (starts: "
+            f"{result.start_log10_spread:.2f}), final log-likelihood spread "
+            f"{ll.max() - ll.min():.2f}."
         )
     return lines
 
 
-def run_demo(out: str, size: str = "small") -> str:
-    """Run every study into ``out`` and write ``out/report.md``; returns the report's path."""
+def _figures(out, files) -> list[str]:
+    return [f"![{os.path.basename(f)}]({_rel(out, f)})\n" for f in files if f.endswith(".png")]
+
+
+def run_demo(out: str, size: str = "small", *, timing: bool = True) -> str:
+    """Run every study into ``out`` and write ``out/report.md``; returns the report's path.
+
+    Args:
+        out: output folder.
+        size: ``"tiny"``, ``"small"`` or ``"full"``.
+        timing: time the observers' online steps (the µs/step column).
+    """
     check_size(size)
+    from .calibration import calibration_study
     from .covariance import covariance_study
-    from .covariance import format_table as cov_table
     from .em import em_study
-    from .em import format_table as em_table
-    from .observers import format_table as obs_table
     from .observers import observer_study
-    from .simulation import format_summary, run_simulation
+    from .simulation import run_simulation
 
     os.makedirs(out, exist_ok=True)
     t0 = time.time()
@@ -123,52 +140,39 @@ def run_demo(out: str, size: str = "small") -> str:
     S.append("## 1. Simulation (SIM1–SIM3)\n")
     for name in ("SIM1", "SIM2", "SIM3"):
         d = os.path.join(out, "simulate", name)
-        _, summary, files = run_simulation(name, seed=0, out=d, path=observer_path(size))
-        print(format_summary(summary), flush=True)
-        S.append("```\n" + format_summary(summary) + "\n```\n")
+        summary = run_simulation(name, seed=0, out=d, path=observer_path(size)).summary
+        print(simulation_summary(summary), flush=True)
+        S.append("```\n" + simulation_summary(summary) + "\n```\n")
     S.append(f"![SIM2 path]({_rel(out, os.path.join(out, 'simulate', 'SIM2', 'path.png'))})\n")
 
     S.append("## 2. Observers OBS1–OBS6\n")
     obs_results = []
     for name in ("SIM1", "SIM2", "SIM3"):
         d = os.path.join(out, "observers", name)
-        r = observer_study(name, out=d, seed=0, path=observer_path(size))
+        r = observer_study(name, out=d, seed=0, path=observer_path(size), timing=timing)
         obs_results.append(r)
-        print(obs_table(r), flush=True)
-        S.append(obs_table(r) + "\n")
-        for f in r["files"]:
-            if f.endswith(".png"):
-                S.append(f"![{name} {os.path.basename(f)}]({_rel(out, f)})\n")
+        print(observers_table(r), flush=True)
+        S.append(observers_table(r) + "\n")
+        S += [f"![{name} {os.path.basename(f)}]({_rel(out, f)})\n" for f in r.files
+              if f.endswith(".png")]  # fmt: skip
     S.append("### What the measurements say\n")
     S += _observer_discussion(obs_results)
     S.append("")
 
     S.append("## 3. Covariances: the COV table\n")
     r = covariance_study(size, out=os.path.join(out, "covariance"))
-    print(cov_table(r), flush=True)
-    S.append(cov_table(r) + "\n")
-    S += [f"![{os.path.basename(f)}]({_rel(out, f)})\n" for f in r["files"] if f.endswith(".png")]
-    S += _cov_discussion(r)
-    S.append("")
+    print(covariance_table(r), flush=True)
+    S += [covariance_table(r) + "\n", *_figures(out, r.files), *_cov_discussion(r), ""]
 
     S.append("## 4. EM vs gradient optimisation vs Alt. 2\n")
     r = em_study(size, out=os.path.join(out, "em"))
     print(em_table(r), flush=True)
-    S.append(em_table(r) + "\n")
-    S += [f"![{os.path.basename(f)}]({_rel(out, f)})\n" for f in r["files"] if f.endswith(".png")]
-    S += _em_discussion(r)
-    S.append("")
+    S += [em_table(r) + "\n", *_figures(out, r.files), *_em_discussion(r), ""]
 
-    if importlib.util.find_spec("jaxfusion.studies.calibration") is not None:
-        from .calibration import calibration_study
-        from .calibration import format_table as cal_table
-
-        S.append("## 5. Accelerometer calibration\n")
-        r = calibration_study(size, out=os.path.join(out, "calibration"))
-        print(cal_table(r), flush=True)
-        S.append(cal_table(r) + "\n")
-        S += [f"![{os.path.basename(f)}]({_rel(out, f)})\n" for f in r.get("files", [])
-              if f.endswith(".png")]  # fmt: skip
+    S.append("## 5. Accelerometer calibration\n")
+    r = calibration_study(size, out=os.path.join(out, "calibration"))
+    print(calibration_table(r), flush=True)
+    S += [calibration_table(r) + "\n", *_figures(out, r.files)]
 
     S.append(f"\n---\nTotal run time {time.time() - t0:.0f} s.\n")
     path = os.path.join(out, "report.md")

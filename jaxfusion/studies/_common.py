@@ -1,0 +1,121 @@
+"""Pieces the studies share: the seed's observers, the TCP error of an estimate, simulated
+records, and writing results to disk.  No study imports another; they all import this."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+
+import jax
+import numpy as np
+
+from ..filters import ekf, eks, linear_observer, linear_observer_from_model, particle_filter
+from ..models import BUILDERS, model_data, tcp_from_states
+from ..sim import get_scenario, make_trajectory, simulate_jit
+
+
+@dataclass(frozen=True)
+class ObserverSpec:
+    """One of the seed's observers: an estimator applied to an estimation model."""
+
+    name: str
+    label: str
+    model: str
+    estimator: str  # "ekf" | "eks" | "pf" | "linear"
+
+
+OBSERVERS = (
+    ObserverSpec("OBS1", "EKF, model 1", "nonlinear", "ekf"),
+    ObserverSpec("OBS2", "EKS, model 1", "nonlinear", "eks"),
+    ObserverSpec("OBS3", "EKF, model 2", "linear_dynamics", "ekf"),
+    ObserverSpec("OBS4", "PF (EKF proposal), model 2", "linear_dynamics", "pf"),
+    ObserverSpec("OBS5", "EKF, model 3", "acceleration_input", "ekf"),
+    ObserverSpec("OBS6", "linear observer, model 4", "linear_acceleration_input", "linear"),
+)
+
+
+def observer_spec(name: str) -> ObserverSpec:
+    """The :class:`ObserverSpec` called ``name`` (``OBS1`` .. ``OBS6``, any case).
+
+    Raises:
+        ValueError: unknown ``name``.
+    """
+    specs = {s.name: s for s in OBSERVERS}
+    if name.upper() not in specs:
+        raise ValueError(f"observer must be one of {sorted(specs)}, got {name!r}")
+    return specs[name.upper()]
+
+
+def build_model(spec: ObserverSpec, robot, Ts, bias: bool, qa0):
+    """The estimation model of ``spec`` for ``robot`` at sample time ``Ts``."""
+    return BUILDERS[spec.model](robot, Ts, bias=bias, qa0=qa0)
+
+
+def run_observer(spec: ObserverSpec, robot, Ts, record, bias: bool, qa0, key=None, opts=None):
+    """State estimates ``(N, nx)`` of observer ``spec`` on ``record`` (a log)."""
+    opts = {} if opts is None else dict(opts)
+    model = build_model(spec, robot, Ts, bias, qa0)
+    ys, us = model_data(spec.model, robot, Ts, record)
+    if spec.estimator == "ekf":
+        return ekf(model, ys, us).filtered_means
+    if spec.estimator == "eks":
+        return eks(model, ys, us).smoothed_means
+    if spec.estimator == "pf":
+        key = jax.random.PRNGKey(0) if key is None else key
+        n = int(opts.get("num_particles", 300))
+        return particle_filter(model, ys, us, key, n, proposal="ekf", linearise_at="mean").means
+    if spec.estimator == "linear":
+        obs = linear_observer_from_model(model, us.shape[1], Ts=Ts)
+        return linear_observer(obs, ys, us)
+    raise ValueError(f"unknown estimator {spec.estimator!r}")
+
+
+def tcp_errors(p_hat, p_true, mask) -> tuple[np.ndarray, float, float]:
+    """``(e, rmse, max)``: the TCP error ``e_k = 1000 |p̂_k - p_k|`` [mm] ``(N,)`` and its RMS
+    and maximum over the samples where ``mask`` ``(N,)`` is true."""
+    e = 1000 * np.linalg.norm(np.asarray(p_hat) - np.asarray(p_true), axis=1)
+    m = np.asarray(mask, dtype=bool)
+    return e, float(np.sqrt(np.mean(e[m] ** 2))), float(e[m].max())
+
+
+def tcp_rmse(model, robot, record) -> float:
+    """TCP RMSE [mm] of the EKF with ``model`` on ``record``'s evaluation part."""
+    ys, us = model_data("nonlinear", robot, record.Ts, record)
+    p = tcp_from_states(robot, ekf(model, ys, us).filtered_means)
+    return tcp_errors(p, record.tcp, record.eval_mask)[1]
+
+
+def simulated_record(name: str, path, seed: int):
+    """``(scenario, trajectory, log)``: one closed-loop run of scenario ``name`` along
+    ``path`` with the noise of ``PRNGKey(seed)``."""
+    sc = get_scenario(name)
+    traj = make_trajectory(sc.nominal, sc.Ts, path)
+    return sc, traj, simulate_jit(sc, traj, jax.random.PRNGKey(seed))
+
+
+def jsonable(x):
+    """``x`` with NamedTuples turned into dicts, arrays into lists and tuple keys into
+    strings, ready for :func:`json.dump`."""
+    if hasattr(x, "_asdict"):
+        return {k: jsonable(v) for k, v in x._asdict().items()}
+    if isinstance(x, dict):
+        return {(k if isinstance(k, str) else str(k)): jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if isinstance(x, (np.ndarray, jax.Array)):
+        return np.asarray(x).tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+def write_text(path: str, text: str) -> str:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write(text)
+    return path
+
+
+def write_json(path: str, data) -> str:
+    return write_text(path, json.dumps(jsonable(data), indent=2))
