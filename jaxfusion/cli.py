@@ -1,6 +1,6 @@
 """The ``jaxfusion`` command line.
 
-    jaxfusion simulate --scenario SIM2 --out DIR
+    jaxfusion simulate --scenario SIM2 [--size tiny|small|full] --out DIR
     jaxfusion study observers --scenario SIM1 [--size tiny|small|full] [--no-timing] --out DIR
     jaxfusion study covariance | em | calibration [--size tiny|small|full] --out DIR
     jaxfusion estimate --data FILE --observer OBS1 --out DIR
@@ -26,8 +26,9 @@ def _x64():
 
 def cmd_simulate(args) -> int:
     from .studies.simulation import format_summary, run_simulation
+    from .studies.sizes import observer_path
 
-    r = run_simulation(args.scenario, seed=args.seed, out=args.out)
+    r = run_simulation(args.scenario, seed=args.seed, out=args.out, path=observer_path(args.size))
     print(format_summary(r.summary))
     for f in r.files:
         print(f"  wrote {f}")
@@ -82,6 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scenario", default="SIM1", help="SIM1, SIM2 or SIM3")
     s.add_argument("--out", default="out/simulate", help="output folder")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--size", choices=("tiny", "small", "full"), default="small",
+                   help="path: a short one (tiny) or the pentagon (small, full)")  # fmt: skip
     s.set_defaults(fn=cmd_simulate)
 
     e = sub.add_parser("estimate", help="run an observer on a recorded log")

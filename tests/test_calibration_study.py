@@ -1,5 +1,6 @@
-"""The calibration study: the planar ↔ six-axis mount mapping against both robots' own
-kinematics and accelerometer models, and the study end to end at size "tiny"."""
+"""The calibration study: the planar ↔ six-axis mount mapping
+(:mod:`jaxfusion.calibration.planar`) against both robots' own kinematics and accelerometer
+models, and the study end to end at size "tiny"."""
 
 import json
 
@@ -41,14 +42,14 @@ def aligned_mount(axes, along, normal, angle=0.0):
     sensor x along the link, sensor z along its normal, sensor y = -n_p."""
     R0 = jnp.stack([axes.along, -axes.plane_normal, axes.normal], axis=1)
     p0 = axes.joint3 + along * axes.along + normal * axes.normal
-    return cs.sixaxis_from_planar(sx.SensorMount(R=R0, p=p0), jnp.zeros(2), angle, axes=axes)
+    return cal.sixaxis_from_planar(sx.SensorMount(R=R0, p=p0), jnp.zeros(2), angle, axes=axes)
 
 
 # ----------------------------------------------------------------------------- mapping
 
 
 def test_link_axes_default_robot():
-    ax = cs.link2_axes()
+    ax = cal.link2_axes()
     # geometry of the default table (SixAxisDH docstring): at q = 0 joint 3 is at
     # (0.175, 0, 1.59), the flange at (1.4905, 0, 1.765), flange z = base +x, x = base -z
     d = np.array([1.4905 - 0.175, 0.0, 1.765 - 1.59])  # joint 3 -> flange, base frame
@@ -62,7 +63,7 @@ def test_link_axes_default_robot():
     assert float(np.degrees(np.arccos(ax.along[2]))) == pytest.approx(7.58, abs=0.01)
     # constant in flange coordinates while the wrist is at zero
     for q in RNG.uniform(-1.0, 1.0, (3, 3)):
-        other = cs.link2_axes(q=q)
+        other = cal.link2_axes(q=q)
         for a, b in zip(ax, other, strict=True):
             np.testing.assert_allclose(a, b, atol=1e-12)
 
@@ -70,9 +71,9 @@ def test_link_axes_default_robot():
 def test_link_axes_rejects_non_planar_arm():
     robot = sx.SixAxisDH(alpha=jnp.array([-np.pi / 2, 0.3, -np.pi / 2, np.pi / 2, -np.pi / 2, 0]))
     with pytest.raises(ValueError, match="axes 2 and 3 must be parallel"):
-        cs.link2_axes(robot)
+        cal.link2_axes(robot)
     with pytest.raises(ValueError, match="tcp must have shape"):
-        cs.link2_axes(tcp=(0.0, 0.0))
+        cal.link2_axes(tcp=(0.0, 0.0))
 
 
 def test_matched_robot_same_tcp():
@@ -88,7 +89,7 @@ def test_mapping_agrees_with_planar_accelerometer_model():
     """A six-axis sensor at the planar mount reads, in its x and z axes, exactly what the
     planar accelerometer model predicts — moving arm, every mount offset and angle."""
     robot6 = matched_sixaxis(PLANAR)
-    ax = cs.link2_axes(robot6)
+    ax = cal.link2_axes(robot6)
     np.testing.assert_allclose(ax.plane_normal, [0.0, -1.0, 0.0], atol=1e-12)
     for _ in range(4):
         a, b = RNG.uniform(0.3, 1.3), RNG.uniform(-0.1, 0.1)
@@ -112,32 +113,32 @@ def test_mapping_agrees_with_planar_accelerometer_model():
 
 
 def test_mapping_of_pure_in_plane_offset_and_rotation():
-    ax = cs.link2_axes()
+    ax = cal.link2_axes()
     nominal = cal.seed_mounts()[2]
     # 1 cm along the link axis and 5 mm along its normal
     moved = sx.SensorMount(R=nominal.R, p=nominal.p + 0.01 * ax.along + 0.005 * ax.normal)
-    dpos, dangle = cs.planar_from_sixaxis(nominal, moved)
+    dpos, dangle = cal.planar_from_sixaxis(nominal, moved)
     np.testing.assert_allclose(dpos, [0.01, 0.005], atol=1e-14)
     assert abs(float(dangle)) < 1e-14
     # flange +z (the forearm direction) is 7.6 degrees off the link axis of the default robot
     dz = sx.SensorMount(R=nominal.R, p=nominal.p + jnp.array([0.0, 0.0, 0.01]))
     expected = 0.01 * np.array([ax.along[2], ax.normal[2]])
-    np.testing.assert_allclose(cs.planar_from_sixaxis(nominal, dz)[0], expected, atol=1e-14)
+    np.testing.assert_allclose(cal.planar_from_sixaxis(nominal, dz)[0], expected, atol=1e-14)
     # out of the arm plane: no planar counterpart
     side = sx.SensorMount(R=nominal.R, p=nominal.p + 0.02 * ax.plane_normal)
-    np.testing.assert_allclose(cs.planar_from_sixaxis(nominal, side)[0], 0.0, atol=1e-14)
+    np.testing.assert_allclose(cal.planar_from_sixaxis(nominal, side)[0], 0.0, atol=1e-14)
     # 2 degrees about the plane normal (base -y): +2 degrees of acc_angle; a tilt about the
     # link axis changes nothing
     turn = cal.matrix_from_rotvec(np.radians(2.0) * ax.plane_normal)
     turned = sx.SensorMount(R=turn @ nominal.R, p=nominal.p)
-    assert float(cs.planar_from_sixaxis(nominal, turned)[1]) == pytest.approx(np.radians(2.0))
+    assert float(cal.planar_from_sixaxis(nominal, turned)[1]) == pytest.approx(np.radians(2.0))
     tilt = cal.matrix_from_rotvec(np.radians(3.0) * ax.along)
     tilted = sx.SensorMount(R=tilt @ nominal.R, p=nominal.p)
-    assert abs(float(cs.planar_from_sixaxis(nominal, tilted)[1])) < 1e-14
+    assert abs(float(cal.planar_from_sixaxis(nominal, tilted)[1])) < 1e-14
     # the sign convention through the planar model: a positive acc_angle turns the sensor
     # axes toward +z, so a still sensor on a horizontal link reads gravity turned back
     robot6 = matched_sixaxis(PLANAR)
-    ax6 = cs.link2_axes(robot6)
+    ax6 = cal.link2_axes(robot6)
     q = jnp.array([0.0, 0.0, 0.0, 0, 0, 0])  # forearm horizontal
     y0 = sx.accelerometer(robot6, q, jnp.zeros(6), jnp.zeros(6), aligned_mount(ax6, 1.0, 0.0))
     y1 = sx.accelerometer(robot6, q, jnp.zeros(6), jnp.zeros(6), aligned_mount(ax6, 1.0, 0.0, 0.1))
@@ -148,15 +149,15 @@ def test_mapping_of_pure_in_plane_offset_and_rotation():
 
 
 def test_mapping_round_trips():
-    ax = cs.link2_axes()
+    ax = cal.link2_axes()
     for nominal in cal.seed_mounts():
         dpos = RNG.normal(scale=0.02, size=2)
         dangle = RNG.normal(scale=0.05)
-        mount = cs.sixaxis_from_planar(nominal, dpos, dangle, axes=ax)
-        back = cs.planar_from_sixaxis(nominal, mount, axes=ax)
+        mount = cal.sixaxis_from_planar(nominal, dpos, dangle, axes=ax)
+        back = cal.planar_from_sixaxis(nominal, mount, axes=ax)
         np.testing.assert_allclose(back[0], dpos, atol=1e-14)
         assert float(back[1]) == pytest.approx(dangle, abs=1e-14)
-        again = cs.sixaxis_from_planar(nominal, *back, axes=ax)
+        again = cal.sixaxis_from_planar(nominal, *back, axes=ax)
         np.testing.assert_allclose(again.R, mount.R, atol=1e-14)
         np.testing.assert_allclose(again.p, mount.p, atol=1e-14)
         # the in-plane error keeps the mount a proper rotation and off the plane normal
@@ -182,7 +183,7 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="mount_deviation must be one of"):
         cs.calibration_study(size="tiny", mount_deviation="random", progress=False)
     with pytest.raises(ValueError, match="dpos must have shape"):
-        cs.sixaxis_from_planar(cal.seed_mounts()[0], jnp.zeros(3), 0.0)
+        cal.sixaxis_from_planar(cal.seed_mounts()[0], jnp.zeros(3), 0.0)
 
 
 # ----------------------------------------------------------------------------- the study
@@ -203,50 +204,58 @@ def test_study_tiny_files_and_table(tiny):
         "calibration_payoff.png",
     }
     assert {p.name for p in out.iterdir()} >= names
-    assert sorted(result["files"]) == sorted(str(out / n) for n in names)
+    assert sorted(result.files) == sorted(str(out / n) for n in names)
     text = cs.format_table(result)
     assert (out / "calibration.md").read_text() == text + "\n"
-    assert result["monte_carlo"] is None  # tiny: one run
+    assert result.monte_carlo is None  # tiny: one run
     rows = [ln for ln in text.splitlines() if ln.startswith("| ") and ln[2].isdigit()]
     assert len(rows) == 10  # five mountings in each of the two tables
-    for i in range(1, 6):
-        assert sum(ln.startswith(f"| {i} |") for ln in rows) == 2
+    for m in result.mountings:
+        orient = next(ln for ln in rows if ln.startswith(f"| {m.test} |"))
+        assert float(orient.split("|")[2]) == pytest.approx(m.angle_true_deg, abs=5e-4)
     data = json.loads((out / "calibration.json").read_text())
     assert len(data["mountings"]) == 5
-    assert (
-        data["payoff"]["runs"][0]["rmse_mm"]["nominal"]
-        == result["payoff"]["runs"][0]["rmse_mm"]["nominal"]
-    )
+    run = result.payoff.runs[0]
+    assert data["payoff"]["runs"][0]["rmse_nominal_mm"] == run.rmse_nominal_mm
+    assert data["mountings"][0]["err_norm_cm"] == result.mountings[0].err_norm_cm
 
 
 def test_study_tiny_calibration_accuracy(tiny):
+    """Each component of the position error l̂ − l_true lies within 4 of its reported
+    standard deviations ``std_total`` (15 components: a 4σ bound fails by chance with
+    probability ~1e-3 for a Gaussian error with the reported std); the orientation error
+    angle |δ| within 4 √(Σ σ_i²) of the reported rotation-vector stds σ_i (E|δ|² = Σ σ_i²);
+    against the nominal the seed's mounting deviation shows up
+    (to 0.1°: the estimate's own error); the scale is the sensor's 1/(1 + 1.5 %) to 1e-3."""
     result, _ = tiny
-    ms = result["mountings"]
+    ms = result.mountings
     assert len(ms) == 5
     for m in ms:
-        i = m["test"] - 1
-        assert 0.0 < m["angle_true_deg"] < 0.5  # small positive: noise only
-        # against the nominal the seed's mounting deviation shows up, as in the seed
-        assert m["angle_nominal_deg"] == pytest.approx(cs.SEED_RESULTS["angle_deg"][i], abs=0.1)
-        assert 0.0 < m["err_norm_cm"] < 1.0
-        assert np.all(np.asarray(m["std_total_cm"]) >= np.asarray(m["std_cm"]))
-        assert np.all(np.asarray(m["std_cm"]) > 0)
-        assert m["kappa"] == pytest.approx(1 / 1.015, abs=1e-3)
+        i = m.test - 1
+        assert 0.0 < m.angle_true_deg < 4 * float(np.linalg.norm(m.rotvec_std_deg))
+        assert m.angle_nominal_deg == pytest.approx(cs.SEED_RESULTS["angle_deg"][i], abs=0.1)
+        np.testing.assert_array_less(np.abs(m.err_cm), 4 * m.std_total_cm)
+        assert m.err_norm_cm == pytest.approx(float(np.linalg.norm(m.err_cm)), rel=1e-12)
+        np.testing.assert_allclose(m.delta_cm, m.l_cm - m.nominal_p_cm, atol=1e-12)
+        assert np.all(m.std_total_cm >= m.std_cm) and np.all(m.std_cm > 0)
+        assert m.kappa == pytest.approx(1 / 1.015, abs=1e-3)
 
 
 def test_study_tiny_payoff(tiny):
+    """SIM3's planar mount error is (10, -5) mm and 2°; the calibrated mounts bring the TCP
+    error below half the nominal one's and to within a factor 2 of the true mount's."""
     result, _ = tiny
-    p = result["payoff"]
-    np.testing.assert_allclose(p["mount_error"]["dpos_mm"], [10.0, -5.0], atol=1e-9)
-    assert p["mount_error"]["dangle_deg"] == pytest.approx(2.0)
-    run = p["runs"][0]
-    assert run["scenario"] == "SIM3-cal" and not run["biases"]
-    x = run["rmse_mm"]
-    assert x["true"] < x["nominal"]
-    assert len(x["calibrated"]) == 5
-    for v in x["calibrated"]:
-        assert v < 0.5 * x["nominal"]  # the calibrated mount lowers the TCP error
-        assert v < 2.0 * x["true"]  # ... to near the best case
-    for c in p["calibrated"]:
-        assert abs(c["residual_dangle_deg"]) < 0.1
-        assert np.all(np.abs(c["residual_dpos_mm"]) < 5.0)
+    p = result.payoff
+    np.testing.assert_allclose(p.mount_dpos_mm, [10.0, -5.0], atol=1e-9)
+    assert p.mount_dangle_deg == pytest.approx(2.0)
+    run = p.runs[0]
+    assert run.scenario == "SIM3-cal" and not run.biases and len(p.runs) == 1
+    assert run.rmse_true_mm < run.rmse_nominal_mm
+    assert len(run.rmse_calibrated_mm) == 5
+    for v in run.rmse_calibrated_mm:
+        assert v < 0.5 * run.rmse_nominal_mm
+        assert v < 2.0 * run.rmse_true_mm
+    for c in p.calibrated:
+        assert abs(c.residual_dangle_deg) < 0.1
+        assert np.all(np.abs(c.residual_dpos_mm) < 5.0)
+        np.testing.assert_allclose(c.residual_dpos_mm, c.dpos_mm - p.mount_dpos_mm, atol=1e-9)

@@ -1,16 +1,21 @@
 """The covariance study (DESIGN §6) end to end at size "tiny" (float64, conftest).
 
-The study runs once per module (about 40-80 s on two cores, dominated by compiling the EKF
-gradient scan on model 1 and the closed-loop simulator).
+The study runs once per module (compile-bound: the EKF gradient scan on model 1 and the
+closed-loop simulator).
 """
 
 import json
-import math
 
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import jaxfusion as jf
+from jaxfusion import models, sim
 from jaxfusion.studies.covariance import SEED_TABLE, covariance_study
+from jaxfusion.studies.sizes import covariance_settings
 
 SIMS = ("SIM1", "SIM2", "SIM3")
 COVS = ("COV1", "COV2", "COV3", "COV4", "COV5")
@@ -30,34 +35,70 @@ def _spd(M):
 
 def test_covariance_study_files(cov):
     res, out = cov
-    for name in ("cov_table.md", "cov_table.json", "cov_heatmap.png", "cov_training.png"):
+    names = ("cov_table.md", "cov_table.json", "cov_heatmap.png", "cov_training.png")
+    for name in names:
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     assert (out / "cov_heatmap.png").read_bytes()[:8] == PNG
-    assert sorted(res["files"]) == sorted(str(out / n) for n in (
-        "cov_table.md", "cov_table.json", "cov_heatmap.png", "cov_training.png"))  # fmt: skip
-
-
-def test_covariance_table_complete_finite_positive(cov):
-    res, out = cov
-    table = res["table"]
-    assert set(table) == set(SIMS)
-    for s in SIMS:
-        assert set(table[s]) == set(COVS)
-        for c in COVS:
-            v = table[s][c]
-            assert isinstance(v, float) and math.isfinite(v) and v > 0, (s, c, v)
+    assert sorted(res.files) == sorted(str(out / n) for n in names)
     js = json.loads((out / "cov_table.json").read_text())
     assert js["size"] == "tiny"
     for s in SIMS:
         for c in COVS:
-            assert js["table"][s][c] == pytest.approx(table[s][c], rel=1e-12)
-    # the trained Q's and the estimated R's are valid covariances, the training curves finite
-    for c in COVS:
-        q = res["covs"][c]
-        assert _spd(q["Q"]) and np.all(np.isfinite(q["history_mm"]))
-        assert q["Q"].shape == ((8, 8) if q["bias"] else (4, 4))
+            assert js["table"][s][c] == pytest.approx(res.table[s][c], rel=1e-12)
+
+
+def test_R_within_sampling_error_of_the_sensor_noise(cov):
+    """The accelerometer channels of R̂ against the simulator's noise variance σ²: a sample
+    variance of N Gaussian samples has standard error σ² √(2/(N-1)); allowed 4 standard
+    errors.  The motor angles move on a still robot too (the white torque disturbance shakes
+    the arm against the controller), so their R̂ is only bounded below by the encoder noise
+    (minus 4 standard errors).  Off-diagonal entries: sample correlation within 4/√N of 0."""
+    res, _ = cov
     for s in SIMS:
-        assert _spd(res["R"][s]) and res["R"][s].shape == (4, 4)
+        R = res.R[s]
+        assert _spd(R) and R.shape == (4, 4)
+        noise = sim.get_scenario(s).noise
+        var = np.concatenate([np.asarray(noise.qm_std), np.asarray(noise.acc_std)]) ** 2
+        n = res.still_samples
+        se = var * np.sqrt(2.0 / (n - 1))
+        np.testing.assert_array_less(np.abs(np.diag(R)[2:] - var[2:]), 4 * se[2:])
+        np.testing.assert_array_less(var[:2] - 4 * se[:2], np.diag(R)[:2])
+        corr = R / np.sqrt(np.outer(np.diag(R), np.diag(R)))
+        assert abs(corr[2, 3]) < 4 / np.sqrt(n), (s, corr)
+
+
+def test_training_lowered_the_loss(cov):
+    """Each optimised Q's training TCP RMSE goes below the default Q's (the first entry of the
+    history), and the trained Q's are valid covariances of the right size."""
+    res, _ = cov
+    steps = covariance_settings("tiny")["steps"]
+    for c in COVS:
+        q = res.covs[c]
+        assert _spd(q.Q) and q.Q.shape == ((8, 8) if q.bias else (4, 4))
+        h = np.asarray(q.history_mm)
+        assert h.shape == (steps,)
+        assert h[1:].min() < h[0], (c, h)
+
+
+def test_cross_evaluation_values(cov):
+    """SIM2's dynamic-model error dominates every column (the seed: 1.1 vs 0.02 mm; a factor 5
+    is a wide margin on the tiny record), and one entry recomputed with ``jf.ekf`` directly
+    on a fresh record of the same seed equals the table's to rounding."""
+    res, _ = cov
+    t = res.table
+    assert set(t) == set(SIMS) and all(set(t[s]) == set(COVS) for s in SIMS)
+    for c in COVS:
+        assert 0 < t["SIM1"][c] < 0.2 * t["SIM2"][c], (c, t["SIM1"][c], t["SIM2"][c])
+    sc = sim.get_scenario("SIM1")
+    traj = sim.make_trajectory(sc.nominal, sc.Ts, covariance_settings("tiny")["path"])
+    log = sim.simulate_jit(sc, traj, jax.random.PRNGKey(2))  # the study's evaluation seed
+    model = models.nonlinear(sc.nominal, sc.Ts, qa0=traj.qa[0])
+    model = eqx.tree_at(lambda m: (m.Q, m.R), model,
+                        (jnp.asarray(res.covs["COV1"].Q), jnp.asarray(res.R["SIM1"])))  # fmt: skip
+    ys, us = models.model_data("nonlinear", sc.nominal, sc.Ts, log)
+    p = models.tcp_from_states(sc.nominal, jf.ekf(model, ys, us).filtered_means)
+    e = 1000 * np.linalg.norm(np.asarray(p - log.tcp), axis=1)[np.asarray(log.eval_mask)]
+    assert t["SIM1"]["COV1"] == pytest.approx(float(np.sqrt(np.mean(e**2))), rel=1e-9)
 
 
 def test_covariance_markdown_has_both_tables(cov):
@@ -73,7 +114,9 @@ def test_covariance_markdown_has_both_tables(cov):
     ours = md.split("The seed's table")[0]
     for s in SIMS:
         row = next(line for line in ours.splitlines() if line.startswith(f"| {s} |"))
-        cells = [c.strip().strip("*") for c in row.strip("|").split("|")[1:]]
+        cells = [c.strip() for c in row.strip("|").split("|")[1:]]
         assert len(cells) == 5
-        np.testing.assert_allclose([float(c) for c in cells], [res["table"][s][c] for c in COVS],
-                                   atol=5e-5)  # fmt: skip
+        best = min(res.table[s], key=res.table[s].get)
+        assert cells[COVS.index(best)].startswith("**")
+        np.testing.assert_allclose([float(c.strip("*")) for c in cells],
+                                   [res.table[s][c] for c in COVS], atol=5e-5)  # fmt: skip

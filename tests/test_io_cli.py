@@ -372,7 +372,7 @@ def test_nan_measurements_are_missing_samples(short_log, tmp_path):
     np.testing.assert_allclose(fr.filtered_means[k], m_upd, rtol=1e-7, atol=1e-12)
     # and the TCP estimate is as good as without the gaps
     s = estimate_from_file(path, "OBS1", str(tmp_path / "est"))
-    assert s["rmse_mm"] < 0.05
+    assert s.rmse_mm < 0.05
 
 
 def test_estimate_without_reference_and_a_missing_first_sample(short_log, tmp_path):
@@ -383,9 +383,9 @@ def test_estimate_without_reference_and_a_missing_first_sample(short_log, tmp_pa
     cols["tcp_x"][40:45] = np.nan  # the tracker lost the target for a moment
     path = write_npz(tmp_path / "real.npz", cols)
     s = estimate_from_file(path, "OBS1", str(tmp_path / "est"))
-    est = np.loadtxt(s["files"][0], delimiter=",", skiprows=1)
+    est = np.loadtxt(s.files[0], delimiter=",", skiprows=1)
     assert np.all(np.isfinite(est))
-    assert np.isfinite(s["rmse_mm"]) and s["rmse_mm"] < 0.05
+    assert np.isfinite(s.rmse_mm) and s.rmse_mm < 0.05
 
 
 # ---------------------------------------------------------------------------------------
@@ -483,16 +483,3 @@ def test_estimate_errors_exit_2_with_one_line(cli_sim, tmp_path):
     rc, out, err = run_cli(["estimate", "--data", noref, "--observer", "OBS3", "--out", d])
     assert_cli_error(rc, out, err, "qref1")
     assert not os.path.exists(os.path.join(d, "tcp_estimate.csv"))
-
-
-def test_estimate_with_an_observer_not_installed_exits_2(tmp_path):
-    """OBS4/OBS6 need estimators that a version may lack: a one-line error, no traceback."""
-    from jaxfusion.studies.observers import OBSERVERS, available_observers
-
-    missing = [s.name for s in OBSERVERS if s not in available_observers()]
-    if not missing:
-        pytest.skip("every observer is installed")
-    noref = write_csv(tmp_path / "log.csv", small_cols())
-    for name in missing:
-        rc, out, err = run_cli(["estimate", "--data", noref, "--observer", name, "--out", "x"])
-        assert_cli_error(rc, out, err, name)

@@ -134,8 +134,9 @@ _AXIS_KEY = 20240611  # fixed: the (unknown) axes of the seed's mounting deviati
 class MountingResult(NamedTuple):
     """One calibration (the seed's experiment) of mounting ``test`` (1..5).
 
-    Angles [deg]: the estimated rotation against the true and the nominal one; ``R`` ``(3, 3)``
-    and ``kappa`` the fitted orientation and scale.  Positions ``(3,)`` in flange coordinates
+    Angles [deg]: the estimated rotation against the true and the nominal one, and the
+    reported standard deviation ``(3,)`` of the rotation-vector error; ``R`` ``(3, 3)`` and
+    ``kappa`` the fitted orientation and scale.  Positions ``(3,)`` in flange coordinates
     [cm]: the estimate ``l_cm``, ``err_cm = l̂ − l_true`` (and its norm), ``delta_cm = l̂ − l^M``,
     the reported ``std_cm`` (residuals) and ``std_total_cm`` (with the orientation
     uncertainty).  The nominal and true mounts and the seed's numbers for this mounting.
@@ -144,6 +145,7 @@ class MountingResult(NamedTuple):
     test: int
     angle_true_deg: float
     angle_nominal_deg: float
+    rotvec_std_deg: np.ndarray
     R: np.ndarray
     kappa: float
     l_cm: np.ndarray
@@ -357,6 +359,7 @@ def _mounting(i, nom, tru, o, p) -> MountingResult:
         test=i + 1,
         angle_true_deg=float(np.degrees(rotation_angle(tru.R, o.R))),
         angle_nominal_deg=float(np.degrees(rotation_angle(nom.R, o.R))),
+        rotvec_std_deg=np.degrees(_np(o.rotvec_std)),
         R=_np(o.R),
         kappa=float(o.kappa),
         l_cm=_np(p.l, 100),
