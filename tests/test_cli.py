@@ -155,10 +155,10 @@ def test_estimate(demo, tmp_path, observer):
     m = re.search(rf"{observer} on (\d+) samples .* rms ([\d.]+) mm, max ([\d.]+) mm", out)
     assert int(m.group(1)) == rec.t.shape[0]
     assert float(m.group(2)) == pytest.approx(_rms(e, rec.eval_mask), abs=2e-3)
-    # and the observer beats the motor-angle baseline by a wide margin (factor 4, as in
-    # the observer study's test)
+    # the same record, robot and observer as in the demo's observer study (3 decimals printed)
     demo_obs = json.loads((d / "observers/SIM1/observers.json").read_text())
-    assert float(m.group(2)) < 0.25 * demo_obs["baseline_rmse_mm"]
+    row = next(r for r in demo_obs["rows"] if r["observer"] == observer and not r["bias"])
+    assert float(m.group(2)) == pytest.approx(row["rmse_mm"], abs=5e-4)
 
 
 def test_calibrate(tmp_path):
