@@ -84,15 +84,17 @@ def test_every_observer_beats_the_baseline_on_sim1(result):
     assert rows["OBS2", False].rmse_mm <= rows["OBS1", False].rmse_mm
 
 
-def test_bias_rows_close_to_the_rows_without(result):
-    """SIM1 has no sensor biases, so bias states only add (unneeded) unknowns: each bias row
-    stays within a factor 3 of the same observer without them (a wrong bias state that the
-    data cannot pin down would cost far more, the bias is ~0.2 mrad on SIM2/3)."""
+def test_bias_rows_against_the_baseline_and_the_rows_without(result):
+    """SIM1 has no sensor biases, so bias states only add unknowns, which the 2 s tiny record
+    cannot pin down: each bias row is worse than the same observer without them, yet still at
+    most half the baseline's error (the bias states' prior std, 5e-4 rad on the motor angles
+    (``models._common.BIAS_PRIOR_STD``), is worth up to ~1 mm at the TCP of the ~2 m arm; the
+    gearbox deflection costs the baseline ~5 mm)."""
     r, _ = result
     for s in OBSERVERS:
         with_b, without = r.row(s.name, True), r.row(s.name, False)
         if with_b.rmse_mm is not None:
-            assert with_b.rmse_mm < 3.0 * without.rmse_mm, format_table(r)
+            assert without.rmse_mm < with_b.rmse_mm < 0.5 * r.baseline_rmse_mm, format_table(r)
 
 
 def test_sim1_below_sim2(result, sim2):
