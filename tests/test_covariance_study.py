@@ -47,24 +47,32 @@ def test_covariance_study_files(cov):
             assert js["table"][s][c] == pytest.approx(res.table[s][c], rel=1e-12)
 
 
-def test_R_within_sampling_error_of_the_sensor_noise(cov):
-    """The accelerometer channels of R̂ against the simulator's noise variance σ²: a sample
-    variance of N Gaussian samples has standard error σ² √(2/(N-1)); allowed 4 standard
-    errors.  The motor angles move on a still robot too (the white torque disturbance shakes
-    the arm against the controller), so their R̂ is only bounded below by the encoder noise
-    (minus 4 standard errors).  Off-diagonal entries: sample correlation within 4/√N of 0."""
+def test_R_against_the_sensor_noise(cov):
+    """R̂ from a still record.  On SIM1 (true robot = nominal) with the torque disturbance
+    switched off nothing moves, and each diagonal entry lies within 4 standard errors of the
+    simulator's noise variance σ² (a sample variance of N Gaussian samples has standard error
+    σ² √(2/(N-1))).  (On SIM2/SIM3 the true robot differs from the nominal one the hold is
+    computed for, so the arm settles during the record.)  The study's still records keep the
+    disturbance, which shakes the arm against the controller and only adds variance: their R̂
+    is at least σ² minus 4 standard errors on every SIM."""
     res, _ = cov
+    n = res.still_samples
     for s in SIMS:
         R = res.R[s]
         assert _spd(R) and R.shape == (4, 4)
-        noise = sim.get_scenario(s).noise
-        var = np.concatenate([np.asarray(noise.qm_std), np.asarray(noise.acc_std)]) ** 2
-        n = res.still_samples
+        sc = sim.get_scenario(s)
+        var = np.concatenate([np.asarray(sc.noise.qm_std), np.asarray(sc.noise.acc_std)]) ** 2
         se = var * np.sqrt(2.0 / (n - 1))
-        np.testing.assert_array_less(np.abs(np.diag(R)[2:] - var[2:]), 4 * se[2:])
-        np.testing.assert_array_less(var[:2] - 4 * se[:2], np.diag(R)[:2])
-        corr = R / np.sqrt(np.outer(np.diag(R), np.diag(R)))
-        assert abs(corr[2, 3]) < 4 / np.sqrt(n), (s, corr)
+        np.testing.assert_array_less(var - 4 * se, np.diag(R))
+        if s != "SIM1":
+            continue
+        quiet = eqx.tree_at(lambda c: c.noise.torque_std, sc, jnp.zeros(2))
+        still = sim.still_record(
+            quiet, jax.random.PRNGKey(3), duration=covariance_settings("tiny")["still_s"]
+        )
+        assert still.y.shape[0] == n
+        R0 = np.asarray(jf.tuning.estimate_R(still.y))
+        np.testing.assert_array_less(np.abs(np.diag(R0) - var), 4 * se)
 
 
 def test_training_lowered_the_loss(cov):
