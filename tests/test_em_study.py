@@ -50,8 +50,9 @@ def test_em_study_curves(emr):
     """EM's log-likelihood never decreases.  Model 1 is nonlinear (EKS linearisation), so
     EM's monotonicity is not guaranteed exactly: allowed slack 1e-7 |L| per step (about
     0.005 at |L| ~ 5e4; the steps seen are +1 to +8).  Every method starts from the same
-    L_{Q_0} (one EKF likelihood underneath), and every method from every start ends at a
-    higher training log-likelihood than it started from."""
+    L_{Q_0} (one EKF likelihood underneath).  EM and Alt. 1 (gradient ascent on L) end at a
+    higher training log-likelihood than they started from, from every start; Alt. 2 fits Q to
+    the smoothed states' increments, a different criterion, so its L may fall (it does here)."""
     res, _ = emr
     c = res.methods["EM"].log_likelihoods
     assert c.shape == (CFG["starts"], CFG["iters"] + 1)
@@ -62,7 +63,8 @@ def test_em_study_curves(emr):
     for name in METHODS:
         m = res.methods[name]
         np.testing.assert_allclose(m.log_likelihoods[:, 0], c[:, 0], rtol=1e-9)
-        assert np.all(m.final_log_likelihood > m.log_likelihoods[:, 0]), name
+        if name != "Alt. 2 (smoothed states)":
+            assert np.all(m.final_log_likelihood > m.log_likelihoods[:, 0]), name
         assert m.Q_diag.shape == (CFG["starts"], 4) and np.all(m.Q_diag > 0), name
 
 
