@@ -1,12 +1,21 @@
-"""Small dense linear algebra, written so that XLA:CPU runs it well on the toolkit's sizes.
+r"""Small dense linear algebra, written so that XLA:CPU runs it well on the toolkit's sizes.
 
 On state sizes of ~4..8, XLA:CPU runs every ``dot`` as a separate library call whose fixed
-cost dwarfs the arithmetic, and batched tiny dots are slow as well; a dot also keeps a scan
-from compiling as one kernel (:mod:`jaxfusion._xla`).  Below the sizes here ``A @ B`` is
-therefore written as a sum of ``k`` outer products, elementwise: XLA fuses it into one loop,
-and it never rounds float32 through TF32 on GPUs.  Its tangent uses ordinary matmuls
-(``custom_jvp``) so that reverse mode transposes dots, not a chain of slices, and compiles
-quickly.  Public JAX API only.
+cost dwarfs the arithmetic, and batched tiny dots are slow as well; a ``dot``, a LAPACK call or
+a scatter also keeps a scan from compiling as one kernel (:mod:`jaxfusion._xla`).  Below the
+sizes here the operations are therefore written out elementwise, so that XLA fuses them with
+their neighbours (and float32 is never rounded through TF32 on GPUs):
+
+- products: :func:`small_matmul` (``A @ B`` as a sum of ``k`` outer products, a plain product
+  above the size bound), built on :func:`columns_times_rows`, whose broadcasting also serves
+  stacks of matrices kept batch-last (``(m, k, B)``, see :mod:`jaxfusion.filters._batched`);
+- an unrolled Cholesky factorisation and substitutions on *entry lists*
+  (:func:`cholesky_entries`, :func:`forward_rows`, :func:`backward_rows`): a matrix is a nested
+  list of its entries, each a scalar or an array of any shape (one value per particle, per
+  sample of a stack, ...), so ``n`` small factorisations become elementwise arithmetic;
+- :func:`solve2`, a 2 x 2 system in closed form.
+
+Public JAX API only; every layer of the package may import this module (it sits below all).
 """
 
 from __future__ import annotations
@@ -14,19 +23,35 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["columns_times_rows", "small_matmul"]
+from ._types import Array, Float
 
-_MM_MAX = 512  # m * k * n up to which A @ B is written elementwise (nx <= 8)
-_MM_K_MAX = 16  # ... and inner dimension k up to which
+__all__ = [
+    "MAX_UNROLLED_INNER",
+    "backward_rows",
+    "cholesky_entries",
+    "columns_times_rows",
+    "forward_rows",
+    "small_matmul",
+    "solve2",
+]
+
+MAX_UNROLLED_INNER = 16
+"""Inner dimension ``k`` up to which :func:`small_matmul` writes ``A @ B`` elementwise."""
+
+_MM_MAX = 512  # default bound on m * k * n for the elementwise product (nx <= 8)
 
 
 def _matmul(A, B):
     return jnp.matmul(A, B, precision=jax.lax.Precision.HIGHEST)
 
 
-def columns_times_rows(A: jax.Array, B: jax.Array) -> jax.Array:
-    """``A @ B`` for matrices ``A (m, k)``, ``B (k, n)`` as the sum over ``i`` of column ``i``
-    of ``A`` times row ``i`` of ``B``: elementwise, so XLA fuses it with its neighbours."""
+def columns_times_rows(A: Array, B: Array) -> Array:
+    """``A @ B`` for ``A (m, k, ...)``, ``B (k, n, ...)`` as the sum over ``i`` of column ``i``
+    of ``A`` times row ``i`` of ``B``: elementwise, so XLA fuses it with its neighbours.
+
+    Trailing axes broadcast, so a stack of matrices kept batch-last (``(m, k, B)`` times
+    ``(k, n, B)``) multiplies as one matrix whose entries are vectors over the stack.
+    """
     out = A[:, 0:1] * B[0:1, :]
     for i in range(1, A.shape[1]):
         out = out + A[:, i : i + 1] * B[i : i + 1, :]
@@ -68,17 +93,87 @@ def _mm_small(A, B):
 
 @_mm_small.defjvp
 def _mm_small_jvp(primals, tangents):
+    # Ordinary matmuls in the tangent, so that reverse mode transposes dots, not a chain of
+    # slices, and compiles quickly.
     A, B = primals
     dA, dB = tangents
     return _mm_small(A, B), _matmul(dA, B) + _matmul(A, dB)
 
 
-def small_matmul(A: jax.Array, B: jax.Array) -> jax.Array:
+def small_matmul(A: Array, B: Array, *, max_size: int | None = _MM_MAX) -> Array:
     """``A @ B`` for a matrix ``A (m, k)`` and a matrix ``(k, n)`` or vector ``(k,)`` ``B``,
-    written elementwise when small (see the note above), so that it fuses, and compiles inside
-    :func:`one_kernel` (a ``dot`` does not)."""
+    written elementwise when small (see the module docstring), so that it fuses and compiles
+    inside :func:`~jaxfusion._xla.one_kernel`; a full-precision ``matmul`` otherwise.
+
+    Args:
+        A, B: the factors.
+        max_size: small means ``0 < k <= MAX_UNROLLED_INNER`` and ``m k n <= max_size`` (the
+            filters' ``nx x nx`` matrices); there the product goes through ``vmap`` as a batched
+            ``matmul`` and its tangent is a ``matmul``.  ``None``: the tall form, for ``A`` of
+            one row per particle times a small matrix ``B (k, n)``: only ``k`` is bounded, and
+            the product stays elementwise under ``vmap`` and in its tangent (the rows already
+            are the batch, and a ``dot`` would keep a one-kernel scan from compiling).
+    """
     k = A.shape[1]
     n = B.shape[1] if B.ndim == 2 else 1
-    if k == 0 or k > _MM_K_MAX or A.shape[0] * k * n > _MM_MAX:
+    if max_size is None and B.ndim == 2 and 0 < k <= MAX_UNROLLED_INNER:
+        return columns_times_rows(A, B)
+    too_big = max_size is not None and A.shape[0] * k * n > max_size
+    if k == 0 or k > MAX_UNROLLED_INNER or too_big:
         return _matmul(A, B)
     return _mm_small(A, B)
+
+
+def cholesky_entries(S):
+    """Unrolled Cholesky ``S = L L^T`` of a small ``S`` (an ``(n, n)`` array or a nested list of
+    entries ``S[i][j]``): ``(L, inv_d, log_d)`` with ``L`` a nested list of entries
+    (``L[i][j]``, ``j <= i``), ``inv_d[j] = 1 / L[j][j]`` (from one ``rsqrt`` per pivot, so the
+    solves multiply instead of divide) and ``log_d[j] = log L_jj^2`` (``sum = log det S``).
+    NaN where ``S`` is not positive definite.
+    """
+    n = len(S)
+    L = [[None] * n for _ in range(n)]
+    inv_d, log_d = [], []
+    for j in range(n):
+        d = S[j][j]
+        for k in range(j):
+            d = d - L[j][k] * L[j][k]
+        rs = jax.lax.rsqrt(d)
+        L[j][j] = d * rs
+        inv_d.append(rs)
+        log_d.append(jnp.log(d))
+        for i in range(j + 1, n):
+            t = S[i][j]
+            for k in range(j):
+                t = t - L[i][k] * L[j][k]
+            L[i][j] = t * rs
+    return L, inv_d, log_d
+
+
+def forward_rows(L, inv_d, B: list) -> list:
+    """Rows of ``L^{-1} B`` (forward substitution) for ``L`` from :func:`cholesky_entries`;
+    ``B`` a list of ``n`` rows (arrays of any common shape)."""
+    rows = []
+    for i, b in enumerate(B):
+        for k in range(i):
+            b = b - L[i][k] * rows[k]
+        rows.append(b * inv_d[i])
+    return rows
+
+
+def backward_rows(L, inv_d, B: list) -> list:
+    """Rows of ``L^{-T} B`` (back substitution) for ``L`` from :func:`cholesky_entries`."""
+    n = len(B)
+    rows = [None] * n
+    for i in reversed(range(n)):
+        b = B[i]
+        for k in range(i + 1, n):
+            b = b - L[k][i] * rows[k]
+        rows[i] = b * inv_d[i]
+    return rows
+
+
+def solve2(M: Float[Array, "2 2"], b: Float[Array, " 2"]) -> Float[Array, " 2"]:
+    """``M^{-1} b`` for a nonsingular 2 x 2 ``M`` in closed form (Cramer's rule)."""
+    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
+    return jnp.stack([M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]]) / det

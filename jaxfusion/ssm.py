@@ -62,7 +62,7 @@ class NonlinearGaussianSSM(eqx.Module):
     or ``h`` with a ``value_and_jacobian(x, u)`` attribute supplies its own Jacobian
     (:func:`jaxfusion.filters._core.value_and_jacobian`), ``G`` with a
     ``process_cov(x, Qs)`` attribute its own ``G(x) Qs G(x)^T``
-    (:func:`jaxfusion.filters._core.noise_cov`).
+    (:func:`jaxfusion.filters._core.process_cov`).
     """
 
     f: Callable
@@ -124,13 +124,6 @@ class NonlinearGaussianSSM(eqx.Module):
         if self.G is None:
             return jnp.eye(self.nx, dtype=x.dtype)
         return jnp.asarray(self.G(x))
-
-    def transition_cov(self, x: Float[Array, " nx"], q_scale=1.0) -> Float[Array, "nx nx"]:
-        """State-space process covariance ``G(x) (q_scale Q) G(x)^T``."""
-        if self.G is None:
-            return q_scale * self.Q
-        Gx = self.noise_map(x)
-        return q_scale * (Gx @ self.Q @ Gx.T)
 
     def astype(self, dtype) -> NonlinearGaussianSSM:
         """Copy with every floating array leaf (also inside ``f``/``h``) cast to ``dtype``."""

@@ -269,8 +269,8 @@ def test_model1_noise_map_is_torque_disturbance():
 @pytest.mark.parametrize("bias", [False, True])
 def test_model1_structured_process_covariance(bias):
     """``G.process_cov`` (the non-zero block only) equals the dense ``G Q G^T`` for any
-    ``Q``, cross terms included, and the filters' ``noise_cov`` takes it."""
-    from jaxfusion.filters._core import noise_cov
+    ``Q``, cross terms included, and the filters' ``process_cov`` takes it."""
+    from jaxfusion.filters._core import process_cov
 
     model = M.nonlinear(ROBOT, TS, bias=bias)
     nx, nv = model.nx, model.nv
@@ -284,14 +284,12 @@ def test_model1_structured_process_covariance(bias):
     np.testing.assert_allclose(fast, dense, rtol=1e-13, atol=1e-13 * np.abs(dense).max())
     np.testing.assert_array_equal(fast[:4], 0.0)
     np.testing.assert_array_equal(fast, fast.T)  # built symmetric (sparse_congruence)
-    got = np.asarray(noise_cov(model.G, x, Q, 0.7))
+    got = np.asarray(process_cov(model.G, x, Q, 0.7))
     np.testing.assert_allclose(got, 0.7 * dense, rtol=1e-13, atol=1e-13 * np.abs(dense).max())
-    ref = np.asarray(eqx.tree_at(lambda m: m.Q, model, Q).transition_cov(x, 0.7))
-    np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-13 * np.abs(dense).max())
 
 
-def test_noise_cov_uses_a_process_cov_hook_and_falls_back_to_the_product():
-    from jaxfusion.filters._core import noise_cov
+def test_process_cov_uses_a_process_cov_hook_and_falls_back_to_the_product():
+    from jaxfusion.filters._core import process_cov
 
     x, Q = jnp.ones(3), jnp.diag(jnp.array([1.0, 2.0]))
     Gm = jnp.array([[1.0, 0.0], [0.5, 1.0], [0.0, 2.0]])
@@ -303,16 +301,16 @@ def test_noise_cov_uses_a_process_cov_hook_and_falls_back_to_the_product():
         def process_cov(self, x, Qs):
             return jnp.full((3, 3), jnp.sum(Qs))  # a sentinel, not G Q G^T
 
-    np.testing.assert_array_equal(noise_cov(Hooked(), x, Q, 2.0), jnp.full((3, 3), 6.0))
-    np.testing.assert_allclose(noise_cov(lambda x: Gm, x, Q, 2.0), 2.0 * Gm @ Q @ Gm.T)
-    np.testing.assert_array_equal(noise_cov(None, x, Q, 2.0), 2.0 * Q)
+    np.testing.assert_array_equal(process_cov(Hooked(), x, Q, 2.0), jnp.full((3, 3), 6.0))
+    np.testing.assert_allclose(process_cov(lambda x: Gm, x, Q, 2.0), 2.0 * Gm @ Q @ Gm.T)
+    np.testing.assert_array_equal(process_cov(None, x, Q, 2.0), 2.0 * Q)
 
     class WrongShape(Hooked):
         def process_cov(self, x, Qs):
             return Qs  # (nv, nv), not (nx, nx)
 
     with pytest.raises(ValueError, match=r"G.process_cov must return shape \(3, 3\)"):
-        noise_cov(WrongShape(), x, Q)
+        process_cov(WrongShape(), x, Q)
 
 
 def test_ekf_and_eks_with_the_hook_equal_a_plain_noise_map(sim1):

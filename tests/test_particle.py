@@ -6,28 +6,19 @@ implementation passes for any key, while a biased weight, a missing term in the 
 weight or a wrong likelihood recursion moves the estimates by many standard errors.
 """
 
-import importlib
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxfusion as jf
-from jaxfusion.filters import ekf
-from jaxfusion.filters import resampling as rs
-from jaxfusion.filters.particle import (
-    LOG_LIKELIHOOD_FLOOR,
-    ParticleFilterResult,
-    _box_muller,
-    _noise_factor,
-    _psd_factor,
-    particle_filter,
-    pf_init,
-    pf_step,
-)
-
-P = importlib.import_module("jaxfusion.filters.particle")  # the module (private helpers)
+from jaxfusion.filters import ParticleFilterResult, ekf, particle_filter, pf_init, pf_step
+from jaxfusion.filters._particle import _moments, _policy, _reductions, _step
+from jaxfusion.filters._particle import _resampling as rs
+from jaxfusion.filters._particle._noise import box_muller as _box_muller
+from jaxfusion.filters._particle._noise import noise_factor as _noise_factor
+from jaxfusion.filters._particle._noise import psd_factor as _psd_factor
+from jaxfusion.filters._particle._state import LOG_LIKELIHOOD_FLOOR
 
 F = np.array([[1.0, 0.1], [-0.2, 0.9]])
 H = np.array([[1.0, 0.5]])
@@ -307,11 +298,11 @@ def test_resampling_by_counts_float32_unbiased(name):
 
 
 def test_ordinary_forms_are_chosen_where_the_scan_is_not_one_kernel(monkeypatch):
-    # The scan compiles as one kernel up to _ONE_KERNEL_MAX_PARTICLES, where a scatter or a
+    # The scan compiles as one kernel up to ONE_KERNEL_MAX_PARTICLES, where a scatter or a
     # matrix product would prevent that: the count-form resampling and the covariance as a
     # product only above; pf_step follows the scan at each size.
     seen, moments = [], []
-    ancestors, weighted_moments = P.ancestors_normalised, P._weighted_moments
+    ancestors, weighted_moments = rs.ancestors_normalised, _moments.weighted_moments
 
     def spy(name, key, W, n, *, by_counts=False):
         seen.append((n, by_counts))
@@ -321,9 +312,9 @@ def test_ordinary_forms_are_chosen_where_the_scan_is_not_one_kernel(monkeypatch)
         moments.append((x.shape[0], by_product))
         return weighted_moments(x, W, by_product)
 
-    monkeypatch.setattr(P, "ancestors_normalised", spy)
-    monkeypatch.setattr(P, "_weighted_moments", spy_moments)
-    small = P._ONE_KERNEL_MAX_PARTICLES
+    monkeypatch.setattr(rs, "ancestors_normalised", spy)
+    monkeypatch.setattr(_step, "weighted_moments", spy_moments)
+    small = _policy.ONE_KERNEL_MAX_PARTICLES
     for n in (small, small + 1):
         particle_filter(MODEL, YS[:3], None, jax.random.key(0), n, proposal="bootstrap")
         pf_step(MODEL, pf_init(MODEL, jax.random.key(0), n), YS[0], proposal="bootstrap")
@@ -334,11 +325,11 @@ def test_ordinary_forms_are_chosen_where_the_scan_is_not_one_kernel(monkeypatch)
 
 @pytest.mark.parametrize("n", [1, 7, 31, 32, 33, 1000, 1001, 1367])
 def test_sum_over_particles_equals_numpy(n):
-    # _sum_rows folds blocks of rows, then sums the rest in blocks: every remainder case
+    # sum_rows folds blocks of rows, then sums the rest in blocks: every remainder case
     rng = np.random.default_rng(n)
     for m in (1, 6, 21):
         a = rng.standard_normal((n, m))
-        got = np.asarray(P._sum_rows(jnp.asarray(a)))
+        got = np.asarray(_reductions.sum_rows(jnp.asarray(a)))
         np.testing.assert_allclose(got, a.sum(axis=0), rtol=1e-12, atol=1e-13 * np.sqrt(n))
 
 
@@ -350,7 +341,7 @@ def test_weighted_moments_against_numpy(by_product):
     x = 0.5 + 1e-3 * rng.standard_normal((1000, 6)) @ rng.standard_normal((6, 6))
     W = rng.random(1000) ** 4
     W /= W.sum()
-    mean, cov = P._weighted_moments(jnp.asarray(x), jnp.asarray(W), by_product=by_product)
+    mean, cov = _moments.weighted_moments(jnp.asarray(x), jnp.asarray(W), by_product=by_product)
     np.testing.assert_allclose(mean, W @ x, rtol=1e-14)
     ref = np.cov(x.T, aweights=W, bias=True)  # sum_i W_i (x_i - mean)(x_i - mean)^T
     np.testing.assert_allclose(cov, ref, rtol=1e-11, atol=1e-12 * np.abs(ref).max())
@@ -358,7 +349,7 @@ def test_weighted_moments_against_numpy(by_product):
 
 
 def test_online_steps_equal_scan_above_the_one_kernel_size():
-    n = P._ONE_KERNEL_MAX_PARTICLES + 1  # the ordinary program, count resampling
+    n = _policy.ONE_KERNEL_MAX_PARTICLES + 1  # the ordinary program, count resampling
     r = particle_filter(MODEL, YS, None, jax.random.key(4), n, proposal="bootstrap")
     st = pf_init(MODEL, jax.random.key(4), n)
     means = []

@@ -24,7 +24,9 @@ from jaxfusion.filters import (
     particle_filter,
     pf_online,
 )
-from jaxfusion.filters import particle as P
+from jaxfusion.filters._particle import _policy
+from jaxfusion.filters._particle._measurement import whitener
+from jaxfusion.filters._particle._proposals import _shared_gaussian
 
 # ---------------------------------------------------------------------------------------
 # The proposal, one step, on a linear Gaussian model
@@ -70,17 +72,8 @@ def test_ekf_proposal_weights_are_optimal_on_linear_model(nv, linearise_at):
     model = model.astype(jnp.float64)
     log_w = jnp.log(jnp.asarray([0.1, 0.3, 0.2, 0.25, 0.15]))
     for k in range(3):  # any sample gives the same weight
-        x, log_alpha = P._propose(
-            model,
-            "ekf",
-            a,
-            B,
-            jax.random.key(k),
-            y,
-            jnp.zeros(0),
-            model.R,
-            log_w,
-            linearise_at=linearise_at,
+        x, log_alpha = jf.filters.EKFProposal(linearise_at).propose(
+            model, a, B, jax.random.key(k), y, jnp.zeros(0), model.R, log_w
         )
         np.testing.assert_allclose(log_alpha, _exact_log_alpha(B, a, y), rtol=0, atol=1e-10)
         assert x.shape == a.shape
@@ -93,7 +86,9 @@ def test_ekf_proposal_samples_the_kalman_posterior(nv):
     model, B, a, y = _one_step_case(nv, seed=1)
     n = 40000
     a_rep = jnp.broadcast_to(a[0], (n, NX))
-    x, _ = P._propose(model, "ekf", a_rep, B, jax.random.key(7), y, jnp.zeros(0), model.R)
+    x, _ = jf.filters.EKFProposal().propose(
+        model, a_rep, B, jax.random.key(7), y, jnp.zeros(0), model.R
+    )
     P0 = np.asarray(B) @ np.asarray(B).T
     S = H_MAT @ P0 @ H_MAT.T + R_MAT
     K = P0 @ H_MAT.T @ np.linalg.inv(S)
@@ -108,7 +103,9 @@ def test_ekf_proposal_samples_the_kalman_posterior(nv):
 def test_missing_component_is_ignored_by_the_proposal():
     model, B, a, y = _one_step_case(3)
     y_miss = y.at[1].set(jnp.nan)
-    _, la = P._propose(model, "ekf", a, B, jax.random.key(0), y_miss, jnp.zeros(0), model.R)
+    _, la = jf.filters.EKFProposal().propose(
+        model, a, B, jax.random.key(0), y_miss, jnp.zeros(0), model.R
+    )
     # exact: only the first component observed
     S = (H_MAT @ np.asarray(B) @ np.asarray(B).T @ H_MAT.T + R_MAT)[:1, :1]
     r = float(y[0]) - np.asarray(a) @ H_MAT[0]
@@ -152,7 +149,7 @@ def test_bad_linearise_at_raises():
     with pytest.raises(ValueError, match="linearise_at"):
         particle_filter(MODEL, YS, None, jax.random.key(0), 10, linearise_at="middle")
     with pytest.raises(ValueError, match="linearise_at"):
-        pf_online(MODEL, jax.random.key(0), 10, linearise_at=None)
+        pf_online(MODEL, jax.random.key(0), 10, linearise_at=3)
 
 
 # ---------------------------------------------------------------------------------------
@@ -311,8 +308,8 @@ def test_shared_gaussian_unrolled_equals_the_dense_formulas():
     r = rng.normal(size=(n, ny))
     r[:, 2] = 0.0
     z = rng.normal(size=(n, nw))
-    wh = P._whitener(jnp.asarray(y), jnp.asarray(R))
-    w, corr = P._shared_gaussian(jnp.asarray(Hw), jnp.asarray(r), jnp.asarray(z), wh)
+    wh = whitener(jnp.asarray(y), jnp.asarray(R))
+    w, corr = _shared_gaussian(jnp.asarray(Hw), jnp.asarray(r), jnp.asarray(z), wh)
     W = np.asarray(wh.W)
     Ht = W @ Hw
     Lam = np.eye(nw) + Ht.T @ Ht
@@ -346,7 +343,7 @@ def test_particle_filter_on_model2_is_one_kernel_on_cpu_for_small_clouds():
         return _tagged_text(jax.jit(fn).lower(ys, us).as_text())
 
     for proposal, lin in (("bootstrap", "particles"), ("ekf", "particles"), ("ekf", "mean")):
-        largest = P._ONE_KERNEL_MAX_PARTICLES
+        largest = _policy.ONE_KERNEL_MAX_PARTICLES
         assert tagged(largest, proposal, lin), (proposal, lin, largest)
         assert not tagged(largest + 1, proposal, lin), (proposal, lin, largest)
 

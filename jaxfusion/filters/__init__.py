@@ -6,8 +6,12 @@
   (lowest latency in a robot loop).
 - :func:`measurement_update`, :func:`predict`: the pure building blocks (also used by the
   particle filter's EKF proposal).
-- :func:`particle_filter`, :func:`pf_init`, :func:`pf_step`: particle filter with an EKF or
-  bootstrap proposal; :func:`systematic`, :func:`stratified`, :func:`multinomial` resampling.
+- :func:`particle_filter`, :func:`pf_init`, :func:`pf_step`, :class:`ParticleFilterState`,
+  :class:`ParticleFilterResult`: particle filter; proposals :class:`EKFProposal`
+  (``linearise_at="particles" | "mean"``) and :class:`Bootstrap`; resampling schemes
+  :func:`systematic`, :func:`stratified`, :func:`multinomial` (or any callable
+  ``(key, log_weights, n) -> indices``).
+- :func:`pf_online`, :class:`OnlinePF`: that step compiled ahead of time, model frozen in.
 - :func:`place_poles`, :func:`design_observer`, :func:`linear_observer`,
   :func:`observer_init`, :func:`observer_step`: the linear pole-placement observer (OBS6).
 """
@@ -32,13 +36,15 @@ from ._linear_observer import observer_init as observer_init
 from ._linear_observer import observer_online as observer_online
 from ._linear_observer import observer_step as observer_step
 from ._linear_observer import place_poles as place_poles
-from .particle import OnlinePF as OnlinePF
-from .particle import ParticleFilterResult as ParticleFilterResult
-from .particle import ParticleFilterState as ParticleFilterState
-from .particle import particle_filter as particle_filter
-from .particle import pf_init as pf_init
-from .particle import pf_online as pf_online
-from .particle import pf_step as pf_step
-from .resampling import multinomial as multinomial
-from .resampling import stratified as stratified
-from .resampling import systematic as systematic
+from ._particle import Bootstrap as Bootstrap
+from ._particle import EKFProposal as EKFProposal
+from ._particle import OnlinePF as OnlinePF
+from ._particle import ParticleFilterResult as ParticleFilterResult
+from ._particle import ParticleFilterState as ParticleFilterState
+from ._particle import multinomial as multinomial
+from ._particle import particle_filter as particle_filter
+from ._particle import pf_init as pf_init
+from ._particle import pf_online as pf_online
+from ._particle import pf_step as pf_step
+from ._particle import stratified as stratified
+from ._particle import systematic as systematic

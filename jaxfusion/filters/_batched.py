@@ -5,14 +5,14 @@ the ``lax.scan`` (the smoother's gains in :func:`jaxfusion.filters.eks`, EM's M-
 batched operation over all ``N`` samples instead of ``N`` sequential tiny ones.
 
 Arrays are batch-first, ``(B, m, n)``; a plain ``(m, n)`` matrix broadcasts against a stack.
-The implementation depends on the size (measured on XLA:CPU, ``B = 20 000``):
+The implementation depends on the size (on XLA:CPU):
 
 - up to 4 x 4, each matrix entry is handled as a vector over the batch (the stack is moved to
-  the batch-last layout ``(m, n, B)``) and a product or an unrolled Cholesky solve becomes
-  elementwise arithmetic on contiguous vectors, which XLA fuses into a few vectorised loops —
-  ~5x faster than a batched ``dot`` at 4 x 4;
+  the batch-last layout ``(m, n, B)``) and a product or an unrolled Cholesky solve
+  (:mod:`jaxfusion._linalg`) becomes elementwise arithmetic on contiguous vectors, which XLA
+  fuses into a few vectorised loops, where a batched ``dot`` pays per tiny matrix;
 - above, the entry-by-entry form grows as ``n^3`` separate vectors through memory and XLA's
-  batched ``dot`` / LAPACK Cholesky and triangular solves are faster (~4x at 8 x 8).
+  batched ``dot`` / LAPACK Cholesky and triangular solves are faster.
 
 Everything is plain ``jax.numpy``, safe under ``jit``, ``vmap`` and ``grad``.
 """
@@ -23,8 +23,8 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
+from .._linalg import backward_rows, cholesky_entries, columns_times_rows, forward_rows
 from .._types import Array
-from ._core import _backward_rows, _cholesky_entries, _forward_rows
 
 __all__ = ["cho_solve", "mm", "mT"]
 
@@ -49,11 +49,8 @@ def mm(A: Array, B: Array) -> Array:
         raise ValueError(f"inner dimensions differ: {A.shape} x {B.shape}")
     if max(m, k, n) > _ENTRYWISE_MAX:
         return jnp.matmul(A, B, precision=jax.lax.Precision.HIGHEST)
-    a, b = _last(A), _last(B)
-    out = a[:, 0, None] * b[None, 0]  # sum of k outer products, entries vectors over B
-    for i in range(1, k):
-        out = out + a[:, i, None] * b[None, i]
-    return jnp.moveaxis(out, -1, 0)
+    # sum of k outer products, entries vectors over B
+    return jnp.moveaxis(columns_times_rows(_last(A), _last(B)), -1, 0)
 
 
 def cho_solve(S: Array, B: Array) -> Array:
@@ -67,6 +64,6 @@ def cho_solve(S: Array, B: Array) -> Array:
             L, jsl.solve_triangular(L, B, lower=True), lower=True, trans="T"
         )
     s, b = _last(S), _last(B)
-    L, inv_d, _ = _cholesky_entries(s)
-    rows = _forward_rows(L, inv_d, [b[i] for i in range(n)])
-    return jnp.moveaxis(jnp.stack(_backward_rows(L, inv_d, rows)), -1, 0)
+    L, inv_d, _ = cholesky_entries(s)
+    rows = forward_rows(L, inv_d, [b[i] for i in range(n)])
+    return jnp.moveaxis(jnp.stack(backward_rows(L, inv_d, rows)), -1, 0)

@@ -8,12 +8,11 @@ callables, never a model, hold no state, and are safe under ``jit``, ``vmap`` an
 Numerics (STYLE §8): Jacobians by forward-mode autodiff (one ``jacfwd`` per function, which also
 yields the function value; or the function's own ``value_and_jacobian``, see
 :func:`value_and_jacobian`; the process covariance likewise from the noise map's own
-``process_cov``, see :func:`noise_cov`), one Cholesky factor of the innovation covariance,
+``process_cov``, see :func:`process_cov`), one Cholesky factor of the innovation covariance,
 triangular solves instead of inverses, the Joseph form for the posterior covariance, one
 symmetrisation per covariance produced.  Speed: per step the cost on a CPU is the number of
-XLA kernels, not the arithmetic, so the small products (``jaxfusion._linalg.small_matmul``)
-and factorisations below are written to fuse (see the note on ``_cholesky``); measured, this
-roughly halves the filter's own time per step at nx = 8 against plain ``@`` / LAPACK.
+XLA kernels, not the arithmetic, so the small products and factorisations below are written to
+fuse (:mod:`jaxfusion._linalg`).
 """
 
 from __future__ import annotations
@@ -26,13 +25,12 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
 from .._batching import batch_specialised
+from .._linalg import backward_rows, cholesky_entries, forward_rows
 from .._linalg import small_matmul as _mm
 from .._types import Array, Float
 
 __all__ = [
-    "cho_solve",
     "measurement_update",
-    "noise_cov",
     "predict",
     "process_cov",
     "value_and_jacobian",
@@ -69,74 +67,27 @@ def _symmetrise(P: Float[Array, "n n"]) -> Float[Array, "n n"]:
     return 0.5 * (P + P.T)
 
 
-# Cholesky factor and triangular solves: LAPACK, except for the tiny innovation covariances of
-# the usual sensors (ny <= 4), where an unrolled factorisation (the same algorithm) fuses with
-# its neighbours instead of paying a library call per step (and per run, batched).
+# The innovation covariance of the usual sensors (ny <= 4) is factorised unrolled
+# (jaxfusion._linalg.cholesky_entries, the same algorithm as LAPACK's): it fuses with its
+# neighbours instead of paying a library call per step (and per run, batched).
 _UNROLL_MAX = 4
 
 
-def _cholesky_entries(S):
-    """Unrolled Cholesky ``S = L L^T`` of a small ``S`` (an ``(n, n)`` array or a nested list of
-    entries ``S[i][j]``): ``(L, inv_d, log_d)`` with ``L`` a nested list of scalars
-    (``L[i][j]``, ``j <= i``), ``inv_d[j] = 1 / L[j][j]`` (from one ``rsqrt`` per pivot, so the
-    solves multiply instead of divide) and ``log_d[j] = log L_jj^2`` (``sum = log det S``).
-    """
-    n = len(S)
-    L = [[None] * n for _ in range(n)]
-    inv_d, log_d = [], []
-    for j in range(n):
-        d = S[j][j]
-        for k in range(j):
-            d = d - L[j][k] * L[j][k]
-        rs = jax.lax.rsqrt(d)
-        L[j][j] = d * rs
-        inv_d.append(rs)
-        log_d.append(jnp.log(d))
-        for i in range(j + 1, n):
-            t = S[i][j]
-            for k in range(j):
-                t = t - L[i][k] * L[j][k]
-            L[i][j] = t * rs
-    return L, inv_d, log_d
-
-
-def _forward_rows(L, inv_d, B: list) -> list:
-    """Rows of ``L^{-1} B`` (forward substitution) for ``L`` from :func:`_cholesky_entries`."""
-    rows = []
-    for i, b in enumerate(B):
-        for k in range(i):
-            b = b - L[i][k] * rows[k]
-        rows.append(b * inv_d[i])
-    return rows
-
-
-def _backward_rows(L, inv_d, B: list) -> list:
-    """Rows of ``L^{-T} B`` (back substitution) for ``L`` from :func:`_cholesky_entries`."""
-    n = len(B)
-    rows = [None] * n
-    for i in reversed(range(n)):
-        b = B[i]
-        for k in range(i + 1, n):
-            b = b - L[k][i] * rows[k]
-        rows[i] = b * inv_d[i]
-    return rows
-
-
 def _whitened_terms(L, inv_d, log_d, r):
-    """``(||L^{-1} r||^2, log det S / 2)`` from :func:`_cholesky_entries` of ``S``."""
-    z = _forward_rows(L, inv_d, [r[i] for i in range(len(log_d))])
+    """``(||L^{-1} r||^2, log det S / 2)`` from :func:`~jaxfusion._linalg.cholesky_entries`
+    of ``S``."""
+    z = forward_rows(L, inv_d, [r[i] for i in range(len(log_d))])
     return sum(zi * zi for zi in z), 0.5 * sum(log_d)
 
 
 def _solve_by_columns(S, B, r):
     """``(S^{-1} B, ||L^{-1} r||^2, log det S / 2)`` with the unrolled factor ``S = L L^T``,
     substituting each column of ``B`` on its scalar entries: independent chains, the fast
-    form inside one kernel (measured on model 1: the smoother's backward step 3.7 -> 2.6 µs,
-    the EKF step ~15% faster, against :func:`_solve_by_rows`)."""
+    form inside one kernel."""
     n = S.shape[0]
-    L, inv_d, log_d = _cholesky_entries(S)
+    L, inv_d, log_d = cholesky_entries(S)
     cols = [
-        _backward_rows(L, inv_d, _forward_rows(L, inv_d, [B[i, c] for i in range(n)]))
+        backward_rows(L, inv_d, forward_rows(L, inv_d, [B[i, c] for i in range(n)]))
         for c in range(B.shape[1])
     ]
     X = jnp.stack([jnp.stack(col) for col in cols], axis=1)
@@ -145,10 +96,10 @@ def _solve_by_columns(S, B, r):
 
 def _solve_by_rows(S, B, r):
     """:func:`_solve_by_columns` substituting whole rows of ``B``: one chain of row operations,
-    the fast form batched (rows of a batch are wide; measured under ``vmap`` of the EKF)."""
+    the fast form batched (rows of a batch are wide)."""
     n = S.shape[0]
-    L, inv_d, log_d = _cholesky_entries(S)
-    X = jnp.stack(_backward_rows(L, inv_d, _forward_rows(L, inv_d, [B[i] for i in range(n)])))
+    L, inv_d, log_d = cholesky_entries(S)
+    X = jnp.stack(backward_rows(L, inv_d, forward_rows(L, inv_d, [B[i] for i in range(n)])))
     return (X, *_whitened_terms(L, inv_d, log_d, r))
 
 
@@ -156,58 +107,7 @@ def _solve_by_rows(S, B, r):
 _solve_unrolled = batch_specialised(_solve_by_columns, _solve_by_rows)
 
 
-def _cholesky(S: Float[Array, "n n"]) -> Float[Array, "n n"]:
-    """Lower Cholesky factor of a symmetric ``S`` (NaN where ``S`` is not positive definite)."""
-    n = S.shape[0]
-    if n == 0 or n > _UNROLL_MAX:
-        return jnp.linalg.cholesky(S)
-    L, _, _ = _cholesky_entries(S)
-    zero = jnp.zeros((), S.dtype)
-    return jnp.stack([jnp.stack([L[i][j] if j <= i else zero for j in range(n)]) for i in range(n)])
-
-
-def _solve_lower(L: Float[Array, "n n"], B: Float[Array, "n k"]) -> Float[Array, "n k"]:
-    """``L^{-1} B`` for lower-triangular ``L`` (forward substitution)."""
-    n = L.shape[0]
-    if n == 0 or n > _UNROLL_MAX:
-        return jsl.solve_triangular(L, B, lower=True)
-    rows = []
-    for i in range(n):
-        r = B[i]
-        for k in range(i):
-            r = r - L[i, k] * rows[k]
-        rows.append(r / L[i, i])
-    return jnp.stack(rows)
-
-
-def _solve_lower_T(L: Float[Array, "n n"], B: Float[Array, "n k"]) -> Float[Array, "n k"]:
-    """``L^{-T} B`` for lower-triangular ``L`` (back substitution)."""
-    n = L.shape[0]
-    if n == 0 or n > _UNROLL_MAX:
-        return jsl.solve_triangular(L, B, lower=True, trans="T")
-    rows = [None] * n
-    for i in reversed(range(n)):
-        r = B[i]
-        for k in range(i + 1, n):
-            r = r - L[k, i] * rows[k]
-        rows[i] = r / L[i, i]
-    return jnp.stack(rows)
-
-
-def cho_solve(L: Float[Array, "n n"], B: Float[Array, "n k"]) -> Float[Array, "n k"]:
-    """``S^{-1} B`` given the lower Cholesky factor ``L`` of ``S``."""
-    return _solve_lower_T(L, _solve_lower(L, B))
-
-
-def process_cov(G: Float[Array, "nx nv"] | None, Q: Float[Array, "nv nv"], q_scale=1.0):
-    """State-space process covariance ``G (q_scale Q) G^T`` (``q_scale Q`` when ``G`` is None);
-    the same as :meth:`~jaxfusion.NonlinearGaussianSSM.transition_cov`, with small products."""
-    if G is None:
-        return q_scale * Q
-    return _mm(_mm(G, q_scale * Q), G.T)
-
-
-def noise_cov(
+def process_cov(
     G: Callable | None, x: Float[Array, " nx"], Q: Float[Array, "nv nv"], q_scale=1.0
 ) -> Float[Array, "nx nx"]:
     r"""Process covariance :math:`G(x)\,(s Q)\,G(x)^\top` at the state ``x`` for a noise map
@@ -216,7 +116,7 @@ def noise_cov(
     Structure-aware fast path, as for :func:`value_and_jacobian`: if ``G`` has a
     ``process_cov(x, Qs) -> (nx, nx)`` attribute it is called with ``Qs = q_scale * Q`` and
     must return ``G(x) Qs G(x)^T`` (a model whose noise map has zero rows, say, computes the
-    non-zero block only); otherwise :func:`process_cov` of ``G(x)``.
+    non-zero block only); otherwise the product of ``G(x)``, written to fuse.
 
     Raises:
         ValueError: (at trace time) if the hook returns a shape other than ``(nx, nx)``.
@@ -230,7 +130,8 @@ def noise_cov(
         if out.shape != (nx, nx):
             raise ValueError(f"G.process_cov must return shape ({nx}, {nx}), got {out.shape}")
         return out
-    return process_cov(jnp.asarray(G(x)), Q, q_scale)
+    Gx = jnp.asarray(G(x))
+    return _mm(_mm(Gx, q_scale * Q), Gx.T)
 
 
 def predict(
@@ -253,7 +154,7 @@ def predict(
         f: transition ``f(x, u) -> (nx,)``.
         u: input ``(nu,)`` (``nu`` may be 0).
         Qx: state-space process covariance ``(nx, nx)`` (for a noise map ``G``,
-            ``G Q G^T``; see :meth:`~jaxfusion.NonlinearGaussianSSM.transition_cov`).
+            ``G Q G^T``; see :func:`process_cov`).
 
     Returns:
         ``(m_pred (nx,), P_pred (nx, nx), F (nx, nx))``; ``F`` is the Jacobian of ``f`` at ``m``
@@ -309,7 +210,7 @@ def measurement_update(
         symmetrise: return ``(P_post + P_post^T) / 2``; ``False`` leaves the rounding-level
             asymmetry to a caller that symmetrises later (the EKF's prediction, whose
             ``sym(F P F^T) = F sym(P) F^T``, and its output: one pass fewer over the covariance
-            per step, ~3 % of a ``vmap``-ed EKF step on model 1, measured).
+            per step).
 
     Returns:
         ``(m_post (nx,), P_post (nx, nx), log_lik ())``: posterior mean and covariance and
@@ -323,7 +224,7 @@ def measurement_update(
     HP = _mm(H, P)  # (ny, nx); P symmetric so (P H^T)^T
     S = _symmetrise(_mm(HP, H.T) + R)  # S = H P H^T + R = L L^T
     # Missing components masked on H P and S, not on H and R: R stays the model's (one matrix
-    # for a whole batch, not one per run under vmap: ~2-4 % of a vmapped EKF step, measured).
+    # for a whole batch, not one per run under vmap).
     S = S * (o[:, None] * o[None, :]) + jnp.diag(1 - o)
     HP = HP * o[:, None]
     ny = S.shape[0]
@@ -331,14 +232,13 @@ def measurement_update(
         # Unrolled: the factor stays a list of scalars and the solves work on the rows of HP
         # and the entries of r, so no matrix is stacked only to be sliced again (each such
         # round trip is a kernel).  The gain and the innovation are substituted separately:
-        # concatenating the rows [HP_i | r_i] to share one substitution made four extra
-        # kernels (measured: model 1's EKF step 4.9 -> 4.5 µs without them).
+        # concatenating the rows [HP_i | r_i] to share one substitution made extra kernels.
         Kt, z_sq, log_det_half = _solve_unrolled(S, HP, r)  # S^{-1} H P = K^T
     else:
-        L = _cholesky(S)
+        L = jnp.linalg.cholesky(S)
         # One forward solve for both the gain and the whitened innovation: L^{-1} [H P | r].
-        W = _solve_lower(L, jnp.concatenate([HP, r[:, None]], axis=1))
-        Kt = _solve_lower_T(L, W[:, :-1])  # S^{-1} H P = K^T
+        W = jsl.solve_triangular(L, jnp.concatenate([HP, r[:, None]], axis=1), lower=True)
+        Kt = jsl.solve_triangular(L, W[:, :-1], lower=True, trans="T")  # S^{-1} H P = K^T
         z = W[:, -1]
         z_sq = jnp.sum(z * z)
         log_det_half = jnp.sum(jnp.log(jnp.diagonal(L)))
@@ -347,8 +247,7 @@ def measurement_update(
     m_post = m + _mm(K, r)
     # Joseph form with (I - K H) P = P - K (H P) =: M (H P is at hand) and, multiplied out on
     # the right, M (I - K H)^T + K R K^T = M - (M H^T - K R) K^T: every product has ny as one
-    # of its dimensions, none is nx x nx x nx, and I - K H is not formed (measured, model 1:
-    # vmap of the EKF over 1000 runs ~8 % faster, the single EKF ~12 %).  Each error of M is
+    # of its dimensions, none is nx x nx x nx, and I - K H is not formed.  Each error of M is
     # still multiplied by (I - K H)^T, so the small posterior of a precise sensor stays accurate
     # (tests/test_ekf.py, float32); forms that expand M H^T as well (P H^T - K H P H^T ...)
     # cancel catastrophically there.

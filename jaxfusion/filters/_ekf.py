@@ -30,11 +30,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import as_array, check_finite, check_positive, is_concrete
 from .._types import Array, Float
 from .._xla import one_kernel
 from ..ssm import FilterResult, NonlinearGaussianSSM
-from ._core import _symmetrise, measurement_update, noise_cov, predict
+from ._core import _symmetrise, measurement_update, predict, process_cov
+from ._inputs import check_output_shapes, prepare, working_dtype
 from ._online import OnlineArgs, aot_compile
 
 __all__ = ["EKFState", "OnlineEKF", "ekf", "ekf_init", "ekf_online", "ekf_step"]
@@ -54,88 +54,6 @@ class EKFState(NamedTuple):
     cov: Float[Array, "nx nx"]
     log_likelihood: Float[Array, ""]
     step: Array
-
-
-# ---------------------------------------------------------------------------------------
-# Helpers
-# ---------------------------------------------------------------------------------------
-def _dtype(model: NonlinearGaussianSSM):
-    """Working floating dtype: that of the model's arrays (default float if they are ints)."""
-    return jnp.result_type(float, model.m0, model.P0, model.Q, model.R)
-
-
-def _check_output_shapes(model: NonlinearGaussianSSM, x, u) -> None:
-    """Trace-time check that ``f``, ``h`` and ``G`` return the shapes the model declares."""
-    nx, ny, nv = model.nx, model.ny, model.nv
-    fs = jax.eval_shape(model.f, x, u)
-    if getattr(fs, "shape", None) != (nx,):
-        raise ValueError(f"f must return shape ({nx},), got {getattr(fs, 'shape', fs)}")
-    hs = jax.eval_shape(model.h, x, u)
-    if getattr(hs, "shape", None) != (ny,):
-        raise ValueError(
-            f"h must return shape ({ny},) (ny = R.shape[0]), got {getattr(hs, 'shape', hs)}"
-        )
-    if model.G is not None:
-        gs = jax.eval_shape(model.G, x)
-        if getattr(gs, "shape", None) != (nx, nv):
-            raise ValueError(f"G must return shape ({nx}, {nv}), got {getattr(gs, 'shape', gs)}")
-
-
-def _check_Rs(Rs, N: int, ny: int):
-    Rs = as_array("Rs", Rs, shape=(N, ny, ny))
-    if not is_concrete(Rs) or Rs.size == 0:
-        return Rs
-    A = np.asarray(Rs, dtype=np.float64)
-    if not np.all(np.isfinite(A)):
-        raise ValueError("Rs must not contain NaN or inf")
-    scale = np.maximum(np.abs(A).max(axis=(1, 2)), np.finfo(np.float64).tiny)
-    tol = 1e-5 if Rs.dtype == jnp.float32 else 1e-8
-    asym = np.abs(A - np.swapaxes(A, 1, 2)).max(axis=(1, 2))
-    bad = np.flatnonzero(asym > tol * scale)
-    if bad.size:
-        raise ValueError(f"Rs[{bad[0]}] must be symmetric, shape ({ny}, {ny})")
-    lam = np.linalg.eigvalsh(A).min(axis=1)
-    bad = np.flatnonzero(lam <= 0)
-    if bad.size:
-        raise ValueError(
-            f"Rs[{bad[0]}] must be positive definite (min eigenvalue {lam[bad[0]]:.3g})"
-        )
-    return Rs
-
-
-def _prepare(model, ys, us, q_scale, Rs, *, min_len: int = 1):
-    """Validate the public inputs before tracing; return them as arrays of the working dtype.
-
-    Raises ``ValueError`` naming the offending argument.  Value checks (NaN, signs,
-    definiteness) run only on concrete arrays; under ``jit``/``vmap``/``grad`` only shapes are
-    checked.
-    """
-    if not isinstance(model, NonlinearGaussianSSM):
-        raise ValueError(f"model must be a NonlinearGaussianSSM, got {type(model).__name__}")
-    model.check()
-    dtype = _dtype(model)
-    ny = model.ny
-    ys = as_array("ys", ys, shape=(None, ny))
-    N = ys.shape[0]
-    if N < min_len:
-        raise ValueError(f"ys must have at least {min_len} sample(s) (N >= {min_len}), got N={N}")
-    if is_concrete(ys) and np.any(np.isinf(np.asarray(ys))):
-        raise ValueError("ys must not contain inf (use NaN for missing measurements)")
-    ys = ys.astype(dtype)
-    if us is not None:
-        us = as_array("us", us, ndim=2)
-        if us.shape[0] != N:
-            raise ValueError(f"us must have shape ({N}, nu) to match ys, got {tuple(us.shape)}")
-        check_finite("us", us)
-        if jnp.issubdtype(us.dtype, jnp.floating):
-            us = us.astype(dtype)
-    if q_scale is not None:
-        q_scale = as_array("q_scale", q_scale, shape=(N,))
-        check_positive("q_scale", q_scale, strict=False)
-        q_scale = q_scale.astype(dtype)
-    if Rs is not None:
-        Rs = _check_Rs(Rs, N, ny).astype(dtype)
-    return model, ys, us, q_scale, Rs
 
 
 # ---------------------------------------------------------------------------------------
@@ -161,7 +79,7 @@ def _step(model: NonlinearGaussianSSM, state: EKFState, inputs, keep_F: bool = F
     # P_f is symmetrised for the output only: the prediction symmetrises F P_f F^T + Qx, which
     # is the same as symmetrising P_f first (see measurement_update's ``symmetrise``).
     m_f, P_f, ll = measurement_update(state.mean, state.cov, y, model.h, u, R, symmetrise=False)
-    Qx = noise_cov(model.G, m_f, model.Q, 1.0 if q_scale is None else q_scale)  # G Q G^T at m_f
+    Qx = process_cov(model.G, m_f, model.Q, 1.0 if q_scale is None else q_scale)  # G Q G^T at m_f
     m_p, P_p, F = predict(m_f, P_f, model.f, u, Qx)
     P_f = _symmetrise(P_f)
     new = EKFState(
@@ -182,10 +100,10 @@ def _init(model: NonlinearGaussianSSM) -> EKFState:
 def _forward(model, ys, us, q_scale, Rs, keep_F: bool = False):
     """Run the EKF scan (traced): the :class:`FilterResult`, and with ``keep_F`` also the
     Jacobians ``F_k (N, nx, nx)`` of the predictions."""
-    model = model.astype(_dtype(model))
+    model = model.astype(working_dtype(model))
     N = ys.shape[0]
     u0 = jnp.zeros((0,), model.m0.dtype) if us is None else us[0]
-    _check_output_shapes(model, model.m0, u0)
+    check_output_shapes(model, model.m0, u0)
 
     def step(state, inputs):
         return _step(model, state, inputs, keep_F)
@@ -242,7 +160,7 @@ def ekf(
 
     Jitted internally (``eqx.filter_jit``) and safe under ``jit``, ``vmap`` and ``grad``.
     """
-    model, ys, us, q_scale, Rs = _prepare(model, ys, us, q_scale, Rs)
+    model, ys, us, q_scale, Rs = prepare(model, ys, us, q_scale, Rs)
     return _ekf_jit(model, ys, us, q_scale, Rs)
 
 
@@ -255,11 +173,11 @@ def ekf_init(model: NonlinearGaussianSSM) -> EKFState:
     if not isinstance(model, NonlinearGaussianSSM):
         raise ValueError(f"model must be a NonlinearGaussianSSM, got {type(model).__name__}")
     model.check()
-    return _init(model.astype(_dtype(model)))
+    return _init(model.astype(working_dtype(model)))
 
 
 def _ekf_step_impl(model, state, y, u, q_scale, R):
-    model = model.astype(_dtype(model))
+    model = model.astype(working_dtype(model))
     dtype = model.m0.dtype
     ny = model.ny
     y = jnp.asarray(y)
@@ -279,7 +197,7 @@ def _ekf_step_impl(model, state, y, u, q_scale, R):
         R = jnp.asarray(R, dtype)
         if R.shape != (ny, ny):
             raise ValueError(f"R must have shape ({ny}, {ny}), got {tuple(R.shape)}")
-    _check_output_shapes(model, model.m0, jnp.zeros((0,), dtype) if u is None else u)
+    check_output_shapes(model, model.m0, jnp.zeros((0,), dtype) if u is None else u)
     state = EKFState(
         jnp.asarray(state.mean, dtype),
         jnp.asarray(state.cov, dtype),
@@ -395,7 +313,7 @@ class OnlineEKF(OnlineArgs):
         if not isinstance(model, NonlinearGaussianSSM):
             raise ValueError(f"model must be a NonlinearGaussianSSM, got {type(model).__name__}")
         model.check()
-        self._setup(model, _dtype(model) if dtype is None else dtype, _init, nu)
+        self._setup(model, working_dtype(model) if dtype is None else dtype, _init, nu)
 
     @property
     def state(self) -> EKFState:
@@ -418,7 +336,7 @@ class OnlineEKF(OnlineArgs):
         if nu < 0:
             raise ValueError(f"nu must be >= 0, got {nu}")
         model, dtype, ny, nx = self.model, self.dtype, self.model.ny, self.model.nx
-        _check_output_shapes(model, model.m0, jnp.zeros((nu,), dtype))
+        check_output_shapes(model, model.m0, jnp.zeros((nu,), dtype))
 
         def step(state, y, u):
             return _ekf_online_step(model, state, y, u)

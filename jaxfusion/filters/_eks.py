@@ -36,8 +36,9 @@ from .._types import Array, Float
 from .._xla import one_kernel
 from ..ssm import NonlinearGaussianSSM, SmootherResult
 from . import _batched as bl
-from ._core import _mm, _solve_unrolled, _symmetrise, noise_cov
-from ._ekf import _dtype, _forward, _prepare
+from ._core import _mm, _solve_unrolled, _symmetrise, process_cov
+from ._ekf import _forward
+from ._inputs import prepare, working_dtype
 
 __all__ = ["eks"]
 
@@ -60,7 +61,7 @@ def _rts_step(model, carry, inputs):
         P_s = _symmetrise(P_f + _mm(_mm(J, Ps_next - P_pn), Jt))
     else:  # the positive semidefinite sum (module docstring)
         q = u_q[1]  # q_scale_k or None
-        Qx = noise_cov(model.G, m_f, model.Q, 1.0 if q is None else q)
+        Qx = process_cov(model.G, m_f, model.Q, 1.0 if q is None else q)
         A = jnp.eye(nx, dtype=P_f.dtype) - _mm(J, F)
         P_s = _symmetrise(_mm(_mm(A, P_f), A.T) + _mm(_mm(J, Qx + Ps_next), Jt))
     m_s = m_f + _mm(J, ms_next - m_pn)
@@ -94,7 +95,7 @@ def _backward(model, fr, Fs, us, q_scale):
 
 @eqx.filter_jit
 def _eks_jit(model, ys, us, q_scale, Rs) -> SmootherResult:
-    model = model.astype(_dtype(model))
+    model = model.astype(working_dtype(model))
     fr, Fs = _forward(model, ys, us, q_scale, Rs, keep_F=True)
     # One kernel on CPU, as the forward scan (_xla.one_kernel).  The cross-covariances
     # P^s_{k+1} J_k^T are one batched product afterwards: a matrix product inside the kernel
@@ -133,5 +134,5 @@ def eks(
     The one-step predicted covariances must be positive definite (they are whenever ``Q`` is,
     or ``F_k`` is nonsingular).  Jitted internally; safe under ``jit``, ``vmap`` and ``grad``.
     """
-    model, ys, us, q_scale, Rs = _prepare(model, ys, us, q_scale, Rs, min_len=2)
+    model, ys, us, q_scale, Rs = prepare(model, ys, us, q_scale, Rs, min_len=2)
     return _eks_jit(model, ys, us, q_scale, Rs)

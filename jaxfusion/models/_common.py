@@ -120,7 +120,7 @@ def diag_sq(*std, dtype=None):
 class NoiseMap(eqx.Module):
     """``model.G`` of an estimation model as a callable ``x -> G(x) (nx, nv)`` that also offers
     the structure-aware ``process_cov(x, Qs) -> G(x) Qs G(x)^T`` the filters look for
-    (:func:`jaxfusion.filters._core.noise_cov`), from the model's ``G_process_cov`` method."""
+    (:func:`jaxfusion.filters._core.process_cov`), from the model's ``G_process_cov`` method."""
 
     model: eqx.Module
 

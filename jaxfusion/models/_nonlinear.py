@@ -27,9 +27,9 @@ import jax
 import jax.numpy as jnp
 
 from .._checks import as_array
+from .._linalg import columns_times_rows
 from ..robot._accelerometer import accelerometer, accelerometer_and_jacobians
 from ..robot.dynamics import (
-    _matmul2,
     arm_acceleration,
     arm_acceleration_and_jacobian,
     mass_matrix_inverse,
@@ -110,7 +110,7 @@ class NonlinearModel(eqx.Module):
         yacc, (dy_dq, dy_dw, dy_da) = accelerometer_and_jacobians(r, qa, qda, qdda)
         z = jnp.zeros((2, 2), dt)
         direct = jnp.concatenate([dy_dq, z, dy_dw, z], axis=1)
-        H_acc = (direct + _matmul2(dy_da, Ja)).astype(dt)
+        H_acc = (direct + columns_times_rows(dy_da, Ja)).astype(dt)
         eye = jnp.eye(2, dtype=dt)
         H_qm = jnp.concatenate([z, eye, z, z], axis=1)
         if self.bias:

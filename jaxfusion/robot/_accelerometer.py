@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from .._linalg import solve2
 from .._types import Array, Float
 from .._vectorised import sincos
 from .kinematics import _mat2, _matvec2, _rot, arm_trig, sensor_point
@@ -75,13 +76,12 @@ def arm_acceleration_from_accelerometer(
     given the (estimated) ``qa, qda``.  ``J_acc`` is 2×2 and invertible away from the
     singular configurations where the sensor point lies on the line through joint 1.
     """
-    from .dynamics import _solve2
     from .kinematics import point_jacobian_dot_times_qd, sensor_jacobian
 
     g_b = jnp.stack([jnp.zeros_like(robot.g), robot.g])
     rhs = _matvec2(sensor_rotation(robot, qa).T, y_acc - robot.acc_bias) - g_b
     rhs = rhs - point_jacobian_dot_times_qd(sensor_point, robot, qa, qda)
-    return _solve2(sensor_jacobian(robot, qa), rhs)  # closed-form 2x2 solve (Cramer)
+    return solve2(sensor_jacobian(robot, qa), rhs)  # closed-form 2x2 solve (Cramer)
 
 
 def accelerometer_and_jacobians(

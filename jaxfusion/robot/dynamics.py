@@ -21,6 +21,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from .._linalg import columns_times_rows, solve2
 from .._types import Array, Float
 from .kinematics import _mat2, _matvec2, arm_trig
 from .params import TwoLinkFlexible
@@ -138,7 +139,7 @@ def arm_acceleration(robot: TwoLinkFlexible, qa, qm, qda, qdm) -> Float[Array, "
         + spring(robot, qa - qm)
         + damping(robot, qda - qdm)
     )
-    return _solve2(mass_matrix(robot, qa), rhs)
+    return solve2(mass_matrix(robot, qa), rhs)
 
 
 def motor_acceleration(robot: TwoLinkFlexible, qa, qm, qda, qdm, tau) -> Float[Array, "2"]:
@@ -186,12 +187,6 @@ def potential_energy(robot: TwoLinkFlexible, x: Float[Array, "8"]) -> Float[Arra
     return robot.g * (robot.m[0] * z1 + robot.m[1] * z2) + spring_e
 
 
-def _solve2(M: Float[Array, "2 2"], b: Float[Array, "2"]) -> Float[Array, "2"]:
-    """Solve a nonsingular 2x2 system in closed form (Cramer's rule; fuses, no LAPACK call)."""
-    det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
-    return jnp.stack([M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]]) / det
-
-
 def static_state(robot: TwoLinkFlexible, qa: Float[Array, "2"]) -> Float[Array, "8"]:
     """Static equilibrium state ``(q_a, q_m^a, 0, 0)`` at arm angles ``qa``.
 
@@ -217,11 +212,6 @@ def _inverse2(M: Float[Array, "2 2"]) -> Float[Array, "2 2"]:
 # ---------------------------------------------------------------------------------------
 # Values with their Jacobians, for the EKF (structure-aware: 2-wide autodiff of the pieces)
 # ---------------------------------------------------------------------------------------
-def _matmul2(A: Float[Array, "2 2"], B: Float[Array, "2 n"]) -> Float[Array, "2 n"]:
-    """``A @ B`` for a 2x2 ``A``, elementwise."""
-    return A[:, 0:1] * B[0:1, :] + A[:, 1:2] * B[1:2, :]
-
-
 def _elementwise_derivative(fn, x):
     """``(fn(x), fn'(x))`` for an elementwise ``fn`` (one forward-mode pass, tangent ones)."""
     return jax.jvp(fn, (x,), (jnp.ones_like(x),))
@@ -244,13 +234,13 @@ def arm_acceleration_and_jacobian(
     ``beta = m_2 l_1 l_{c2}`` only ``M_{11} = .. + 2 beta cos q_2`` and ``M_{12} = .. + beta cos
     q_2`` vary, ``C = beta sin q_2 (-(2 qd_1 qd_2 + qd_2^2), qd_1^2)`` and ``G`` is a sum of
     ``cos q_1`` and ``cos q_{12}`` terms; ``M_a^{-1}`` in closed form.  ``tests/test_online.py``
-    checks the result against ``jax.jacfwd`` of :func:`arm_acceleration` (measured: ~3 % of a
-    ``vmap``-ed EKF step on model 1 faster than 2-wide forward-mode autodiff of the pieces).
+    checks the result against ``jax.jacfwd`` of :func:`arm_acceleration` (the closed forms
+    cost less than 2-wide forward-mode autodiff of the pieces).
     """
     delta = qa - qm
     T, Tp = _elementwise_derivative(lambda dl: spring(robot, dl), delta)
     M = mass_matrix(robot, qa)
-    qdda = _solve2(
+    qdda = solve2(
         M, -(coriolis(robot, qa, qda) + gravity(robot, qa) + T + damping(robot, qda - qdm))
     )
     s1, _, s2, c2, s12, _ = arm_trig(qa)
@@ -271,7 +261,7 @@ def arm_acceleration_and_jacobian(
         [-(dq + jnp.diag(Tp)), jnp.diag(Tp), -(dw + jnp.diag(d)), jnp.diag(d)],
         axis=1,
     )
-    return qdda, _matmul2(_inverse2(M), db)  # the M of qdda, not computed again
+    return qdda, columns_times_rows(_inverse2(M), db)  # the M of qdda, not computed again
 
 
 def state_derivative_and_jacobian(

@@ -1,19 +1,31 @@
-r"""Resampling schemes for particle filters: ancestor indices from log-weights.
+r"""Resampling: ancestor indices from log-weights, and how the particle filter calls it.
 
-Each scheme draws ``n`` ancestor indices :math:`a_1..a_n` from the normalised weights
+**The contract.**  A resampling scheme is a callable ``(key, log_weights, n) -> indices``:
+``key`` a PRNG key, ``log_weights (N,)`` *log*-weights (unnormalised are fine; the filter
+passes normalised ones, ``logsumexp == 0``), ``n`` the number of ancestors (a Python int) and
+``indices`` ``(n,)`` integers in ``[0, N)``.  Log-weights, not weights, as everywhere in the
+filter: they neither underflow nor need renormalising.  Pass any such callable as
+``particle_filter(..., resampling=fn)`` (it runs under ``jit`` inside the filter's scan; a
+function, not a lambda made anew per call, so that the compiled filter is reused); the
+strings ``"systematic"``, ``"stratified"``, ``"multinomial"`` name the built-ins.
+
+**The built-ins** draw ``n`` ancestor indices :math:`a_1..a_n` from the normalised weights
 :math:`W_i = e^{\ell_i} / \sum_j e^{\ell_j}` of ``N`` particles so that every particle is
 chosen, in expectation, :math:`n W_i` times (all three are unbiased):
 
-* ``multinomial``: :math:`n` independent draws, :math:`a_j = F^{-1}(U_j)`, :math:`U_j \sim U[0,1)`;
-* ``stratified``: one uniform per stratum, :math:`U_j = (j + V_j)/n`, :math:`V_j \sim U[0,1)`;
-* ``systematic``: one uniform for all, :math:`U_j = (j + V)/n`, :math:`V \sim U[0,1)`;
+* :func:`multinomial`: :math:`n` independent draws, :math:`a_j = F^{-1}(U_j)`,
+  :math:`U_j \sim U[0,1)`;
+* :func:`stratified`: one uniform per stratum, :math:`U_j = (j + V_j)/n`, :math:`V_j \sim U[0,1)`;
+* :func:`systematic`: one uniform for all, :math:`U_j = (j + V)/n`, :math:`V \sim U[0,1)`;
 
-where :math:`F^{-1}(u) = \min\{i : \sum_{l \le i} W_l > u\}` is found with ``searchsorted`` on the
+where :math:`F^{-1}(u) = \min\{i : \sum_{l \le i} W_l > u\}` is found with a search on the
 cumulative weights, :math:`O(n \log N)` (for the two sorted schemes, optionally from each
 particle's count of points instead, :math:`O(N + n)`: :func:`ancestors_normalised`).
-Particles of zero weight are never chosen.  Stratified
-and systematic resampling have lower variance than multinomial (systematic the lowest in
-practice, so particle filters default to it).
+Particles of zero weight are never chosen.  Stratified and systematic resampling have lower
+variance than multinomial (systematic the lowest in practice, so the filter defaults to it).
+The filter recognises the built-ins (:func:`ancestors`) and runs their specialised forms on
+the weights it has at hand: the search inside a one-kernel scan, the counts in XLA's ordinary
+program; the same indices as calling them.
 
 The weights are normalised in log space (``logsumexp``).  If every log-weight is ``-inf`` or
 ``NaN`` (all weights underflowed) the schemes fall back to uniform weights instead of
@@ -29,11 +41,13 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from .._types import Array, Float, PRNGKeyArray
+from ..._types import Array, Float, PRNGKeyArray
 
 __all__ = [
     "SCHEMES",
+    "ancestors",
     "ancestors_normalised",
+    "as_resampling",
     "multinomial",
     "normalise_log_weights",
     "stratified",
@@ -143,10 +157,9 @@ def ancestors_normalised(
     ``by_counts``: for ``systematic`` and ``stratified``, find the ancestors from each
     particle's count of points (:func:`_ancestors_by_counts`: a scatter-add and a prefix sum)
     instead of a binary search over the cumulative weights — the same indices, faster in
-    XLA's ordinary program (measured, bootstrap filter on model 2, 400 samples, one core:
-    1000 particles 100.4 -> 92.6 µs per step, 300: 36.5 -> 34.5), but a scatter keeps a program
-    from compiling as one kernel (``jaxfusion._xla.one_kernel``).  ``multinomial`` always
-    searches (its points are not sorted).
+    XLA's ordinary program, but a scatter keeps a program from compiling as one kernel
+    (``jaxfusion._xla.one_kernel``).  ``multinomial`` always searches (its points are not
+    sorted).
     """
     n = _check_n(n)
     if by_counts and name in ("systematic", "stratified"):
@@ -213,4 +226,47 @@ SCHEMES: dict[str, Callable] = {
     "stratified": stratified,
     "multinomial": multinomial,
 }
-"""Resampling schemes by name (the ``resampling=`` argument of the particle filter)."""
+"""The built-in schemes by name (the strings the ``resampling=`` argument accepts)."""
+
+
+def as_resampling(resampling) -> Callable:
+    """The resampling callable for the ``resampling=`` argument: a name of :data:`SCHEMES`
+    or any callable ``(key, log_weights, n) -> indices``; ``ValueError`` otherwise."""
+    if isinstance(resampling, str):
+        if resampling in SCHEMES:
+            return SCHEMES[resampling]
+    elif callable(resampling):
+        return resampling
+    raise ValueError(
+        "resampling must be a callable (key, log_weights, n) -> indices (n,) or one of "
+        f"{tuple(SCHEMES)}, got {resampling!r}"
+    )
+
+
+def ancestors(
+    resampling: Callable,
+    key: PRNGKeyArray,
+    W: Float[Array, " N"],
+    log_W: Float[Array, " N"],
+    n: int,
+    *,
+    by_counts: bool = False,
+) -> Array:
+    """``n`` ancestor indices ``(n,)`` int32 by ``resampling`` for the normalised weights ``W``
+    (and their logarithms ``log_W``).
+
+    A built-in runs :func:`ancestors_normalised` on ``W`` (``by_counts`` as there); any other
+    callable is called as ``resampling(key, log_W, n)``, and its output checked at trace time.
+    """
+    name = next((nm for nm, fn in SCHEMES.items() if fn is resampling), None)
+    if name is not None:
+        return ancestors_normalised(name, key, W, n, by_counts=by_counts)
+    idx = resampling(key, log_W, n)
+    shape, dtype = jnp.shape(idx), getattr(idx, "dtype", None)
+    if shape != (n,) or dtype is None or not jnp.issubdtype(dtype, jnp.integer):
+        raise ValueError(
+            f"resampling must return {n} integer ancestor indices, shape ({n},); "
+            f"{getattr(resampling, '__name__', resampling)!r} returned shape {shape}, "
+            f"dtype {dtype}"
+        )
+    return jnp.asarray(idx).astype(jnp.int32)
