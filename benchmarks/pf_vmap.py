@@ -37,7 +37,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxfusion as jf  # noqa: E402
-from jaxfusion.filters import particle as _particle  # noqa: E402
+from jaxfusion.filters._particle import _policy  # noqa: E402
 
 TS = 5e-4
 PROPOSALS = {
@@ -85,8 +85,8 @@ def main(argv=None) -> None:
             program = "single run, once per key (reference)"
             jobs.append(({**base, "program": program}, once_per_key(single)))
     # the peer: plain vmap's batched program of the same filter (one_at_a_time switched off)
-    original = _particle.one_at_a_time
-    _particle.one_at_a_time = lambda fn: fn
+    original = _policy.one_at_a_time
+    _policy.one_at_a_time = lambda fn: fn
     jax.clear_caches()
     try:
         for n in args.sizes:
@@ -97,7 +97,7 @@ def main(argv=None) -> None:
                 row.update(program="vmap: batched program (peer)", max_abs_diff_means=float(diff))
                 jobs.append((row, batched))
     finally:
-        _particle.one_at_a_time = original
+        _policy.one_at_a_time = original
         jax.clear_caches()
 
     best = [None] * len(jobs)

@@ -312,3 +312,45 @@ def test_one_at_a_time_loops_over_the_batch_with_the_same_values():
     if jax.default_backend() == "cpu":
         assert "stablehlo.while" in text.as_text()
     assert "stablehlo.while" not in plain.as_text()
+
+
+# ---------------------------------------------------------------------------------------
+# jaxfusion._linalg: the elementwise forms against NumPy
+# ---------------------------------------------------------------------------------------
+def test_small_matmul_forms_equal_numpy_and_the_tall_form_stays_elementwise():
+    from jaxfusion._linalg import small_matmul
+
+    rng = np.random.default_rng(0)
+    A, B, v = rng.normal(size=(300, 6)), rng.normal(size=(6, 4)), rng.normal(size=6)
+    for max_size in (512, None):
+        np.testing.assert_allclose(small_matmul(A[:8], B, max_size=max_size), A[:8] @ B, 1e-14)
+    np.testing.assert_allclose(small_matmul(A, B, max_size=None), A @ B, rtol=1e-13)
+    np.testing.assert_allclose(small_matmul(A[:4], v), A[:4] @ v, rtol=1e-13)
+    # the tall form: no dot, also under vmap (the particle filter's one-kernel scan)
+    As = jnp.asarray(np.stack([A, 2 * A]))
+    fn = jax.vmap(lambda A: small_matmul(A, jnp.asarray(B), max_size=None))
+    assert "dot_general" not in str(jax.make_jaxpr(fn)(As))
+    np.testing.assert_allclose(fn(As)[1], 2 * A @ B, rtol=1e-13)
+    # the default form above its bound is a plain product
+    assert "dot_general" in str(jax.make_jaxpr(small_matmul)(jnp.asarray(A), jnp.asarray(B)))
+
+
+def test_unrolled_cholesky_on_entry_lists_and_solve2_equal_numpy():
+    from jaxfusion._linalg import backward_rows, cholesky_entries, forward_rows, solve2
+
+    rng = np.random.default_rng(1)
+    n, batch = 5, 7
+    M = rng.normal(size=(batch, n, n))
+    S = M @ np.swapaxes(M, 1, 2) + n * np.eye(n)
+    b = rng.normal(size=(batch, n))
+    entries = [[jnp.asarray(S[:, i, j]) for j in range(n)] for i in range(n)]  # batch-last
+    L, inv_d, log_d = cholesky_entries(entries)
+    x = backward_rows(L, inv_d, forward_rows(L, inv_d, [jnp.asarray(b[:, i]) for i in range(n)]))
+    np.testing.assert_allclose(np.stack(x, -1), np.linalg.solve(S, b[..., None])[..., 0], 1e-12)
+    Lref = np.linalg.cholesky(S)
+    for i in range(n):
+        for j in range(i + 1):
+            np.testing.assert_allclose(L[i][j], Lref[:, i, j], rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(sum(log_d), np.linalg.slogdet(S)[1], rtol=1e-12)
+    M2, b2 = rng.normal(size=(2, 2)), rng.normal(size=2)
+    np.testing.assert_allclose(solve2(jnp.asarray(M2), jnp.asarray(b2)), np.linalg.solve(M2, b2))

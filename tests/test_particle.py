@@ -488,3 +488,101 @@ def test_bad_inputs_raise_naming_argument():
         pf_init(model, key, 0)
     with pytest.raises(ValueError, match="proposal"):
         pf_step(model, pf_init(model, key, 4), YS[0], proposal="x")
+
+
+# ---------------------------------------------------------------------------------------
+# Choices as objects: proposals and resampling callables
+# ---------------------------------------------------------------------------------------
+def _wrapped_systematic(key, log_weights, n):
+    """A user's own scheme: the public systematic called generically (not recognised)."""
+    return jf.filters.systematic(key, log_weights, n)
+
+
+def _fixed_run(proposal="bootstrap", **kw):
+    return particle_filter(MODEL, YS, None, jax.random.key(5), 200, proposal=proposal, **kw)
+
+
+@pytest.mark.parametrize("thr", [0.5, 1.0])
+def test_user_resampling_callable_runs_generically_and_equals_the_builtin(thr):
+    ref = _fixed_run(resampling="systematic", ess_threshold=thr)
+    assert np.asarray(ref.resampled).any()
+    got = _fixed_run(resampling=_wrapped_systematic, ess_threshold=thr)
+    np.testing.assert_array_equal(got.means, ref.means)
+    np.testing.assert_array_equal(got.log_likelihood, ref.log_likelihood)
+    builtin = _fixed_run(resampling=jf.filters.systematic, ess_threshold=thr)
+    np.testing.assert_array_equal(builtin.means, ref.means)
+    # and the callable is really called: another scheme changes the result
+    other = _fixed_run(resampling=jf.filters.multinomial, ess_threshold=thr)
+    assert not np.array_equal(other.means, ref.means)
+
+
+def test_user_resampling_callable_is_called_by_the_online_steppers():
+    key = jax.random.key(9)
+    r = particle_filter(MODEL, YS, None, key, 64, resampling=_wrapped_systematic)
+    ref = particle_filter(MODEL, YS, None, key, 64, resampling="systematic")
+    np.testing.assert_array_equal(r.means, ref.means)
+    st = pf_init(MODEL, key, 64)
+    for y in YS:
+        st, _, _ = pf_step(MODEL, st, y, resampling=_wrapped_systematic)
+    np.testing.assert_allclose(st.log_likelihood, r.log_likelihood, rtol=0, atol=1e-10)
+    pf = jf.filters.pf_online(MODEL, key, 64, resampling=_wrapped_systematic)
+    means = np.array([pf.update(y) for y in YS])
+    np.testing.assert_allclose(means, r.means, rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize(
+    "bad,what",
+    [
+        (lambda k, lw, n: jnp.zeros((n + 1,), jnp.int32), r"shape \(201,\)"),
+        (lambda k, lw, n: jnp.zeros((n, 1), jnp.int32), r"shape \(200, 1\)"),
+        (lambda k, lw, n: jnp.zeros((n,)), "dtype float"),
+    ],
+)
+def test_resampling_callable_with_a_wrong_output_raises(bad, what):
+    with pytest.raises(ValueError, match=r"resampling must return 200 integer.*" + what):
+        _fixed_run(resampling=bad, ess_threshold=1.0)
+
+
+@pytest.mark.parametrize(
+    "obj,kw",
+    [
+        (jf.filters.Bootstrap(), {"proposal": "bootstrap"}),
+        (jf.filters.EKFProposal(), {"proposal": "ekf"}),
+        (jf.filters.EKFProposal("particles"), {"proposal": "ekf", "linearise_at": "particles"}),
+        (jf.filters.EKFProposal(linearise_at="mean"), {"proposal": "ekf", "linearise_at": "mean"}),
+    ],
+)
+def test_proposal_objects_equal_their_string_forms_bitwise(obj, kw):
+    got, ref = _fixed_run(proposal=obj), _fixed_run(**kw)
+    for a, b in zip(got, ref, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_proposal_objects_are_hashable_static_configuration():
+    assert jf.filters.EKFProposal("mean") == jf.filters.EKFProposal(linearise_at="mean")
+    assert hash(jf.filters.EKFProposal("mean")) == hash(jf.filters.EKFProposal("mean"))
+    assert jf.filters.EKFProposal() != jf.filters.EKFProposal("mean")
+    assert jax.tree_util.tree_leaves(jf.filters.EKFProposal("mean")) == []
+    # the two linearisations really differ (the test above could not pass by accident)
+    a = _fixed_run(proposal=jf.filters.EKFProposal())
+    b = _fixed_run(proposal=jf.filters.EKFProposal("mean"))
+    assert not np.array_equal(a.means, b.means)
+
+
+def test_bad_proposal_and_resampling_values_name_the_argument():
+    key = jax.random.key(0)
+    for bad in ("optimal", jf.filters.EKFProposal, None, 3):
+        with pytest.raises(ValueError, match=r"proposal must be .*'ekf', 'bootstrap'"):
+            particle_filter(MODEL, YS, None, key, 10, proposal=bad)
+    with pytest.raises(ValueError, match=r"linearise_at must be one of \('particles', 'mean'\)"):
+        jf.filters.EKFProposal("middle")
+    with pytest.raises(ValueError, match="linearise_at configures proposal='ekf' only"):
+        particle_filter(
+            MODEL, YS, None, key, 10, proposal=jf.filters.EKFProposal(), linearise_at="mean"
+        )
+    accepted = r"\('systematic', 'stratified', 'multinomial'\)"
+    for bad in ("residual", 3, None):
+        with pytest.raises(ValueError, match=r"resampling must be a callable .*" + accepted):
+            particle_filter(MODEL, YS, None, key, 10, resampling=bad)
+        with pytest.raises(ValueError, match="resampling"):
+            jf.filters.pf_online(MODEL, key, 10, resampling=bad)

@@ -86,11 +86,11 @@ def run_observer(spec: ObserverSpec, robot, Ts, record, bias: bool, qa0, key=Non
     if spec.estimator == "eks":
         return eks(model, ys, us).smoothed_means
     if spec.estimator == "pf":
-        from ..filters import particle_filter
+        from ..filters import EKFProposal, particle_filter
 
         key = jax.random.PRNGKey(0) if key is None else key
         n = int(opts.get("num_particles", 300))
-        return particle_filter(model, ys, us, key, n, proposal="ekf", linearise_at="mean").means
+        return particle_filter(model, ys, us, key, n, proposal=EKFProposal("mean")).means
     if spec.estimator == "linear":
         from ..filters import linear_observer, linear_observer_from_model
 
@@ -111,10 +111,12 @@ def online_timing(spec: ObserverSpec, robot, Ts, record, bias, qa0, opts=None, r
         state = None
         step = lambda s, y, u: (s, online.update(y, u))
     elif spec.estimator == "pf":
-        from ..filters import pf_online
+        from ..filters import EKFProposal, pf_online
 
         n = int(opts.get("num_particles", 300))
-        online = pf_online(model, jax.random.PRNGKey(0), n, linearise_at="mean", nu=us.shape[1])
+        online = pf_online(
+            model, jax.random.PRNGKey(0), n, proposal=EKFProposal("mean"), nu=us.shape[1]
+        )
         state = None
         step = lambda s, y, u: (s, online.update(y, u))
     elif spec.estimator == "linear":
