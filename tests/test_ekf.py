@@ -130,6 +130,7 @@ def test_loglik_equals_dense_joint_gaussian():
 
 def test_linear_equals_pykalman():
     import pykalman
+
     model, mats, ys, us = linear_problem(seed=2)
     kf = pykalman.KalmanFilter(
         transition_matrices=mats["F"],
@@ -224,6 +225,7 @@ def test_fully_missing_row_is_pure_prediction():
     _close(fr.predicted_covs[k_miss + 1], F @ fr.filtered_covs[k_miss] @ F.T + Q)
     # pykalman treats a masked row as missing too
     import pykalman
+
     kf = pykalman.KalmanFilter(
         transition_matrices=F,
         observation_matrices=mats["H"],

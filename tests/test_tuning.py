@@ -365,6 +365,7 @@ def test_em_equals_pykalman(short_lin, free_run):
     equals pykalman's first update.  pykalman's ``initial_state_mean/covariance`` is the prior
     of x_0, as ours."""
     import pykalman
+
     model, res = free_run
     _, ys, _ = short_lin
     ys = np.asarray(ys)
