@@ -46,15 +46,15 @@ if os.environ["JAX_COMPILATION_CACHE_DIR"]:  # also if a plugin imported JAX bef
     jax.config.update("jax_persistent_cache_min_compile_time_secs", secs)
 
 
-# Longest first (seconds of one run on the 2-core VM, compilation included; the rest follow in
-# collection order).  Matched against the test id.
+# Longest first (one run on the 2-core VM, compilation included; the rest follow in collection
+# order).  Matched against the test id.
 _LONGEST_FIRST = (
-    "03_particle_filter.ipynb",  # ~135 s
-    "test_observer_study.py",  # ~145 s
-    "04_covariance_tuning.ipynb",  # ~120 s
-    "02_observers.ipynb",  # ~110 s
-    "test_covariance_study.py",  # ~105 s
-    "test_em_study.py",  # ~90 s
+    "03_particle_filter.ipynb",
+    "test_observer_study.py",
+    "02_observers.ipynb",
+    "04_covariance_tuning.ipynb",
+    "test_covariance_study.py",
+    "test_em_study.py",
     "test_particle_online.py",
     "test_particle.py",
     "test_tuning.py",
