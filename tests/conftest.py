@@ -49,6 +49,7 @@ if os.environ["JAX_COMPILATION_CACHE_DIR"]:  # also if a plugin imported JAX bef
 # Longest first (one run on the 2-core VM, compilation included; the rest follow in collection
 # order).  Matched against the test id.
 _LONGEST_FIRST = (
+    "test_cli.py",
     "03_particle_filter.ipynb",
     "test_observer_study.py",
     "02_observers.ipynb",

@@ -13,6 +13,7 @@ import pytest
 import jaxfusion as jf
 import jaxfusion.models as M
 import jaxfusion.robot as R
+from jaxfusion import _xla as jf_xla
 from jaxfusion.filters import OnlineEKF, ekf, ekf_online
 from jaxfusion.filters._core import _mm
 from jaxfusion.robot._accelerometer import accelerometer_and_jacobians
@@ -142,7 +143,8 @@ def test_online_state_assignment_and_the_packed_update_agree_with_the_pure_step(
     _close(st.cov, fr.predicted_covs[20])
     assert int(st.step) == 20 and st.step.dtype == jnp.int32
     if jax.default_backend() == "cpu":  # the packed step compiles to one kernel (jaxfusion._xla)
-        assert 'xla_cpu_small_call="true"' in filt._packed_program()
+        on = jf_xla.fast_path_enabled()
+        assert ('xla_cpu_small_call="true"' in filt._packed_program()) == on
         assert isinstance(filt._yu_arg, jax.Array)  # [y | u] passed without a copy
     filt.reset(state)  # reset to an explicit state, too
     with pytest.raises(ValueError, match="state must hold"):

@@ -324,6 +324,7 @@ def _tagged_text(text: str) -> bool:
     return "xla_cpu_small_call" in text
 
 
+@pytest.mark.fast_path
 def test_particle_filter_on_model2_is_one_kernel_on_cpu_for_small_clouds():
     """Every proposal's scan compiles as one kernel up to ``_ONE_KERNEL_MAX_PARTICLES``
     particles (no LAPACK, dot, scatter or large reduction left in the step: a regression costs
