@@ -70,3 +70,25 @@ def test_the_check_sees_relative_imports():
     ekf = PACKAGE / "filters" / "_ekf.py"
     names = set(_imports(ekf, ("jaxfusion", "filters", "_ekf")))
     assert "jaxfusion._xla" in names and "jaxfusion.ssm" in names
+
+
+def test_no_public_name_shadows_a_module_of_its_package():
+    """``jaxfusion.filters.ekf`` is the function and ``import jaxfusion.filters.ekf`` fails,
+    rather than a module and a function answering to the same name (mock.patch, :mod:)."""
+    import importlib
+    import inspect
+    import pkgutil
+
+    import jaxfusion
+
+    packages = ["jaxfusion"] + [
+        i.name for i in pkgutil.walk_packages(jaxfusion.__path__, "jaxfusion.") if i.ispkg
+    ]
+    clashes = []
+    for name in packages:
+        pkg = importlib.import_module(name)
+        for sub in pkgutil.iter_modules(pkg.__path__):
+            obj = getattr(pkg, sub.name, None)
+            if obj is not None and not inspect.ismodule(obj):
+                clashes.append(f"{name}.{sub.name}")
+    assert len(packages) > 8 and not clashes
