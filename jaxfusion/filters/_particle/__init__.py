@@ -65,9 +65,10 @@ that fails (``Q`` singular with rounding), the symmetric square root from ``eigh
   - ``"mean"``: once, at the weighted mean :math:`\bar a` of the :math:`a^i`:
     :math:`h^i = h(\bar a) + H (a^i - \bar a)`, one :math:`H`, so one ``(nw, nw)``
     factorisation and gain serve every particle.  Cost: about a bootstrap filter's (one ``h``
-    per particle, for the weights).  The filter stays exact (the weights use the exact
-    ``h``); only the proposal is less tailored when the cloud is wide compared with the
-    curvature of ``h``.  For model 2 on the SIM records (a cloud of ~1e-5 rad) it is as
+    per particle, for the weights).  The weights use the exact ``h``, so the filter remains
+    consistent as the number of particles grows; but when the cloud is wide compared with the
+    curvature of ``h`` (a bimodal posterior, say) the proposal can all but miss a mode, and the
+    estimate is then biased at any practical number of particles.  For model 2 on the SIM records (a cloud of ~1e-5 rad) it is as
     efficient as ``"particles"`` (same ESS and TCP error).
 
 **Weights and likelihood.**  With normalised log-weights :math:`\log W_{k-1}^i` carried from the
