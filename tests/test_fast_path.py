@@ -29,9 +29,13 @@ N = 200  # steps: the ordinary programs execute > 10 events per step, one kernel
 
 
 def _thunks_executed(run, hlo: str) -> int:
-    """How many thunks of the compiled program ``hlo`` (its optimised HLO text) execute while
-    ``run()`` runs (after a warm-up): trace events named after one of its instructions."""
-    names = set(re.findall(r"^\s*(?:ROOT )?%?([\w.\-]+) = ", hlo, re.M))
+    """Work units XLA:CPU executes while ``run()`` runs (after a warm-up): trace events named
+    after an instruction of the compiled program ``hlo`` (its optimised HLO text) -- one per
+    executed thunk -- plus ``ThunkExecutor::Execute`` events, one per executed sequence of
+    thunks (a loop body's iteration included), which older jaxlibs record instead."""
+    names = set(re.findall(r"^\s*(?:ROOT )?%?([\w.\-]+) = ", hlo, re.M)) | {
+        "ThunkExecutor::Execute"
+    }
     jax.block_until_ready(run())
     with tempfile.TemporaryDirectory() as d:
         with jax.profiler.trace(d, create_perfetto_trace=True):
@@ -45,6 +49,15 @@ def _thunks_executed(run, hlo: str) -> int:
 def _events_executed(fn, *args) -> int:
     """Thunks executed by the jitted ``fn(*args)``."""
     return _thunks_executed(lambda: fn(*args), fn.lower(*args).compile().as_text())
+
+
+def _per_thunk_events() -> bool:
+    """Whether this jaxlib's profiler records each thunk (not only each thunk sequence): a
+    scan with a matrix product (never one kernel; over XLA's own 1 KiB small-loop limit)
+    executes several thunks per step."""
+    A = jnp.eye(64) * 0.5
+    fn = jax.jit(lambda xs: jax.lax.scan(lambda c, x: (jnp.sin(A @ c) + x, c), xs[0], xs)[1])
+    return _events_executed(fn, jnp.ones((N, 64))) > 3 * N
 
 
 def _programs():
@@ -88,9 +101,9 @@ def test_scans_run_as_one_kernel_on_cpu(cpu, name):
     fn, *args = _programs()[name]
     events = _events_executed(fn, *args)
     if _xla.fast_path_enabled():
-        assert events < N, f"{name}: {events} thunks executed over {N} steps"
-    else:  # the measurement tells the two forms apart
-        assert events > 10 * N, f"{name}: {events} thunks executed over {N} steps"
+        assert events < N // 2, f"{name}: {events} thunks executed over {N} steps"
+    else:  # the measurement tells the two forms apart (at least one sequence per step)
+        assert events >= N, f"{name}: {events} thunks executed over {N} steps"
 
 
 def test_switching_the_fast_path_off_gives_the_same_values(cpu, monkeypatch):
@@ -109,10 +122,19 @@ def test_switching_the_fast_path_off_gives_the_same_values(cpu, monkeypatch):
         # Rounding only: the two programs may contract or order a few operations differently,
         # and the stiff model amplifies that to ~1e-11 of an array's scale.
         np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-9 * float(np.abs(b).max()))
-    assert _events_executed(jax.jit(lambda y, u: fn(y, u).smoothed_means), ys, us) > 10 * N
+    assert _events_executed(jax.jit(lambda y, u: fn(y, u).smoothed_means), ys, us) >= N
+
+
+def test_the_pinned_jax_records_every_thunk(cpu):
+    pinned = (pathlib.Path(__file__).parent.parent / "constraints" / "pinned.txt").read_text()
+    if f"jax=={jax.__version__}\n" not in pinned:
+        pytest.skip(f"jax {jax.__version__} is not the pinned one")
+    assert _per_thunk_events()
 
 
 def test_online_steps_run_as_one_kernel_on_cpu(cpu):
+    if not _per_thunk_events():  # one step is one sequence of thunks either way
+        pytest.skip(f"jaxlib {jax.__version__}'s profiler records thunk sequences only")
     model = jf.models.nonlinear(jf.robot.TwoLinkFlexible(), 5e-4)
     m2 = jf.models.linear_dynamics(jf.robot.TwoLinkFlexible(), 5e-4)
     calls = 20
