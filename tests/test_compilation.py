@@ -178,8 +178,8 @@ _ON = jax.default_backend() == "cpu" and _xla.fast_path_enabled()
 
 
 def _tagged(fn, *args) -> bool:
-    """Whether ``fn``'s compiled program carries the one-kernel tag (always False where the
-    fast path is off, or off CPU)."""
+    """Whether ``fn``'s compiled program carries the one-kernel tag (ours, or the one XLA puts
+    on its own small loops); whether it really runs as one kernel: tests/test_fast_path.py."""
     text = jax.jit(fn).lower(*args).compile().as_text()
     return 'xla_cpu_small_call="true"' in text
 
@@ -200,7 +200,8 @@ def test_one_kernel_equals_the_function_and_is_one_call_on_cpu():
     got, ref = jax.jit(fused)(x0, xs, scale), jax.jit(_elementwise_scan)(x0, xs, scale)
     for g, r in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(ref), strict=True):
         np.testing.assert_allclose(g, r, rtol=1e-14, atol=1e-15)
-    assert _tagged(fused, x0, xs, scale) == _ON
+    if _ON:  # (off, XLA may tag such a small loop itself: the grep cannot tell)
+        assert _tagged(fused, x0, xs, scale)
 
 
 def test_one_kernel_leaves_what_the_legacy_emitter_cannot_compile_an_ordinary_call():
@@ -220,7 +221,8 @@ def test_one_kernel_leaves_what_the_legacy_emitter_cannot_compile_an_ordinary_ca
     # An unused input is dropped before the call (tagged, and no abort).
     unused = one_kernel(lambda x, y: jax.lax.scan(lambda c, r: (c + r, c), x[0], x))
     np.testing.assert_allclose(jax.jit(unused)(A, A[0])[0], A[0] + A.sum(0), rtol=1e-14)
-    assert _tagged(unused, A, A[0]) == _ON
+    if _ON:
+        assert _tagged(unused, A, A[0])
 
 
 def _weighted_row_sums(x, w):
@@ -242,7 +244,8 @@ def test_one_kernel_leaves_large_reductions_to_xla():
         fused = one_kernel(_weighted_row_sums)
         got, ref = jax.jit(fused)(x, w), jax.jit(_weighted_row_sums)(x, w)
         np.testing.assert_allclose(got[1], ref[1], rtol=1e-13)
-        assert _tagged(fused, x, w) == (tagged and _ON)
+        if _ON:
+            assert _tagged(fused, x, w) == tagged
 
 
 def test_one_kernel_under_grad_vmap_and_with_closed_over_tracers():
