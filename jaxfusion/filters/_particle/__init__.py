@@ -68,8 +68,9 @@ that fails (``Q`` singular with rounding), the symmetric square root from ``eigh
     per particle, for the weights).  The weights use the exact ``h``, so the filter remains
     consistent as the number of particles grows; but when the cloud is wide compared with the
     curvature of ``h`` (a bimodal posterior, say) the proposal can all but miss a mode, and the
-    estimate is then biased at any practical number of particles.  For model 2 on the SIM records (a cloud of ~1e-5 rad) it is as
-    efficient as ``"particles"`` (same ESS and TCP error).
+    estimate is then biased at any practical number of particles.  For model 2 on the SIM
+    records (a cloud of ~1e-5 rad) it is as efficient as ``"particles"`` (same ESS and TCP
+    error).
 
 **Weights and likelihood.**  With normalised log-weights :math:`\log W_{k-1}^i` carried from the
 previous step (uniform after resampling, and at ``k = 0``),
