@@ -10,7 +10,8 @@ column        required   meaning
 ``qm1, qm2``  yes        motor angles referred to the arm side, ``q_m^a`` [rad]
 ``acc_x``     yes        accelerometer reading along sensor x [m/s^2]
 ``acc_z``     yes        accelerometer reading along sensor z [m/s^2]
-``qref1, qref2``  no     arm angle reference [rad] (model 2 needs it: its jerk is the input)
+``qref1, qref2``  no     arm angle reference [rad] (model 2 needs it: its jerk is the input;
+                         the observers start from its first row)
 ``tcp_x, tcp_z``  no     measured TCP, e.g. from a laser tracker [m]
 ``eval``      no         1 on the evaluation part of the path, else 0
 ============  =========  ==========================================================
@@ -27,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._columns import read_columns
+from ._files import atomic_write
 
 REQUIRED = ("t", "tau1", "tau2", "qm1", "qm2", "acc_x", "acc_z")
 OPTIONAL = ("qref1", "qref2", "tcp_x", "tcp_z", "eval")
@@ -58,10 +60,11 @@ class Record:
 def read_log(path: str) -> Record:
     """Read a log (``.npz``, ``.csv`` or ``.mat``) into a :class:`Record`.
 
-    NaN in the measurement columns marks a missing sample (the filters skip it); NaN in
-    ``t`` or the torques is an error.  Raises a one-line ``ValueError`` naming the file (and
-    the column) for a missing or malformed file or column (see :mod:`jaxfusion._columns`);
-    columns other than those listed in the module docstring are ignored.
+    NaN in the measurement columns marks a missing sample (the filters skip it); NaN or inf
+    in ``t``, the torques or the reference is an error.  Raises a one-line ``ValueError``
+    naming the file (and the column) for a missing or malformed file or column (see
+    :mod:`jaxfusion._columns`); columns other than those listed in the module docstring are
+    ignored.
     """
     cols = read_columns(path, REQUIRED + OPTIONAL)
     t = cols.column("t", finite=True)
@@ -77,9 +80,12 @@ def read_log(path: str) -> Record:
     u = np.stack([g["tau1"], g["tau2"]], axis=1)
     y = np.stack([g["qm1"], g["qm2"], g["acc_x"], g["acc_z"]], axis=1)
     rec = Record(t=t, u=u, y=y)
-    pair = lambda a, b: np.stack([cols.column(a, rows=n), cols.column(b, rows=n)], axis=1)
-    if "qref1" in cols or "qref2" in cols:
-        rec.qa_ref = pair("qref1", "qref2")
+
+    def pair(a, b, finite=False):
+        return np.stack([cols.column(k, rows=n, finite=finite) for k in (a, b)], axis=1)
+
+    if "qref1" in cols or "qref2" in cols:  # a reference is computed, never missing
+        rec.qa_ref = pair("qref1", "qref2", finite=True)
         rec.jerk_ref = jerk_from_reference(rec.qa_ref, float(np.median(dt)))
     if "tcp_x" in cols or "tcp_z" in cols:
         rec.tcp = pair("tcp_x", "tcp_z")
@@ -126,20 +132,24 @@ def record_columns(log) -> dict[str, np.ndarray]:
 
 
 def write_log(path: str, log) -> str:
-    """Write a log in the format chosen by the extension (``.npz``, ``.csv``, ``.mat``)."""
+    """Write a log in the format chosen by the extension (``.npz``, ``.csv``, ``.mat``).
+
+    The file appears under ``path`` only once it is complete (written to a temporary file
+    and renamed, :func:`jaxfusion._files.atomic_write`).
+    """
     cols = record_columns(log)
     ext = os.path.splitext(path)[1].lower()
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    if ext == ".npz":
-        np.savez(path, **cols)
-    elif ext == ".csv":
-        names = list(cols)
-        data = np.stack([cols[k] for k in names], axis=1)
-        np.savetxt(path, data, delimiter=",", header=",".join(names), comments="", fmt="%.17g")
-    elif ext == ".mat":
-        from scipy.io import savemat
-
-        savemat(path, cols)
-    else:
+    if ext not in (".npz", ".csv", ".mat"):
         raise ValueError(f"path must end in .npz, .csv or .mat, got {path!r}")
+    if ext == ".mat":
+        from scipy.io import savemat
+    with atomic_write(path) as fh:
+        if ext == ".npz":
+            np.savez(fh, **cols)
+        elif ext == ".csv":
+            names = list(cols)
+            data = np.stack([cols[k] for k in names], axis=1)
+            np.savetxt(fh, data, delimiter=",", header=",".join(names), comments="", fmt="%.17g")
+        else:
+            savemat(fh, cols)
     return path

@@ -58,6 +58,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._columns import Columns, read_columns
+from .._files import atomic_write
 from ..robot.sixaxis import G_DEFAULT, SensorMount, SixAxisDH
 from .orientation import OrientationFit, fit_orientation
 from .position import PositionFit, axis1_speed, fit_position
@@ -251,17 +252,19 @@ def save_calibration_data(path: str | os.PathLike, data: CalibrationData) -> Non
             lines += ["", f"[{t}]", ",".join(names)]
             n = len(cols[names[0]])
             lines += [",".join(_fmt(t, c, cols[c][k]) for c in names) for k in range(n)]
-        path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+        with atomic_write(path, "w") as fh:
+            fh.write("\n".join(lines) + "\n")
     elif suffix in (".npz", ".mat"):
         flat = {
             f"{t}_{c}": np.asarray(v, dtype=np.int64 if (t, c) in _INTEGER else np.float64)
             for t, cols in tables.items()
             for c, v in cols.items()
         }
-        if suffix == ".npz":
-            np.savez(path, **flat)
-        else:
-            _scipy_io().savemat(str(path), flat)
+        with atomic_write(path) as fh:
+            if suffix == ".npz":
+                np.savez(fh, **flat)
+            else:
+                _scipy_io().savemat(fh, flat)
     else:
         raise ValueError(f"{path.name}: unsupported file type '{suffix}' (use .csv, .npz, .mat)")
 

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
+from .._files import atomic_write
 from ..filters import ekf, eks, linear_observer, linear_observer_from_model, particle_filter
 from ..models import BUILDERS, model_data, tcp_from_states
 from ..sim import get_scenario, make_trajectory, simulate_jit
@@ -111,11 +112,27 @@ def jsonable(x):
 
 
 def write_text(path: str, text: str) -> str:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w", encoding="utf-8") as fh:
+    """Write ``text`` (UTF-8) to ``path`` atomically; returns ``path``."""
+    with atomic_write(path, "w") as fh:
         fh.write(text)
     return path
 
 
 def write_json(path: str, data) -> str:
     return write_text(path, json.dumps(jsonable(data), indent=2))
+
+
+def write_study(out: str, table: tuple[str, str], data: tuple[str, object], figures):
+    """Write a study's figures (``figures()`` returns their paths), then its JSON data, then
+    its markdown table last, so that a table on disk means a complete set of files.
+
+    Args:
+        out: the folder; table: ``(file name, markdown)``; data: ``(file name, jsonable)``.
+
+    Returns:
+        the paths ``(table, data, *figures)``.
+    """
+    figs = list(figures())
+    js = write_json(os.path.join(out, data[0]), data[1])
+    md = write_text(os.path.join(out, table[0]), table[1])
+    return (md, js, *figs)

@@ -12,6 +12,8 @@ import os
 import numpy as np
 from matplotlib.figure import Figure
 
+from .._files import atomic_write
+
 
 def subplots(nrows: int = 1, ncols: int = 1, figsize=(6.4, 4.8), **kw):
     """``(fig, axes)`` like ``plt.subplots``, but a free-standing figure."""
@@ -24,9 +26,10 @@ def new_figure(w: float = 6.4, h: float = 4.8):
 
 
 def save(fig, path: str) -> str:
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    """Save ``fig`` to ``path`` (format from the suffix) atomically; returns ``path``."""
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_write(path) as fh:
+        fig.savefig(fh, dpi=120, format=os.path.splitext(path)[1][1:] or "png")
     return path
 
 

@@ -63,7 +63,6 @@ orientation fit (one chain of LAPACK calls) and fits the positions one experimen
 from __future__ import annotations
 
 import math
-import os
 import time
 from functools import partial
 from typing import NamedTuple
@@ -94,7 +93,7 @@ from ..robot.params import TwoLinkFlexible
 from ..robot.sixaxis import SensorMount, SixAxisDH
 from ..sim import Scenario, SensorNoise, make_trajectory, sim3, simulate_jit
 from ..sim.trajectory import default_path
-from ._common import tcp_rmse, write_json, write_text
+from ._common import tcp_rmse, write_study
 from ._figures import calibration_figures
 from ._tables import calibration_table
 from .sizes import check_size, short_path
@@ -593,8 +592,7 @@ format_table = calibration_table
 
 def _write(result: CalibrationStudyResult, out: str) -> tuple[str, ...]:
     data = {k: v for k, v in result._asdict().items() if k != "files"}
-    files = [
-        write_text(os.path.join(out, "calibration.md"), format_table(result) + "\n"),
-        write_json(os.path.join(out, "calibration.json"), data),
-    ]
-    return tuple(files + calibration_figures(result, out))
+    table = ("calibration.md", format_table(result) + "\n")
+    return write_study(
+        out, table, ("calibration.json", data), lambda: calibration_figures(result, out)
+    )

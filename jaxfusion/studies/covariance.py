@@ -21,7 +21,6 @@ same scenario (mean removed), as the seed estimated it from measurement data.
 
 from __future__ import annotations
 
-import os
 from typing import NamedTuple
 
 import equinox as eqx
@@ -33,7 +32,7 @@ from tqdm.auto import tqdm
 from ..models import TCPOutput, model_data, nonlinear
 from ..sim import still_record
 from ..tuning import estimate_R, optimise_Q
-from ._common import simulated_record, tcp_rmse, write_json, write_text
+from ._common import simulated_record, tcp_rmse, write_study
 from ._figures import covariance_figures
 from ._tables import SEED_COV_TABLE, covariance_table
 from .sizes import covariance_settings
@@ -139,8 +138,5 @@ format_table = covariance_table
 def _write(result: CovarianceStudyResult, out: str) -> tuple[str, ...]:
     data = {k: v for k, v in result._asdict().items() if k != "files"}
     data["seed_table"] = SEED_TABLE
-    files = [
-        write_text(os.path.join(out, "cov_table.md"), format_table(result) + "\n"),
-        write_json(os.path.join(out, "cov_table.json"), data),
-    ]
-    return tuple(files + covariance_figures(result, out))
+    return write_study(out, ("cov_table.md", format_table(result) + "\n"), ("cov_table.json", data),
+                       lambda: covariance_figures(result, out))  # fmt: skip

@@ -11,7 +11,6 @@ solution from all starts, and EM gives the lowest estimation error.
 
 from __future__ import annotations
 
-import os
 from typing import NamedTuple
 
 import equinox as eqx
@@ -25,7 +24,7 @@ from ..filters import ekf
 from ..models import model_data, nonlinear, tcp_from_states
 from ..sim import still_record
 from ..tuning import em_batch, estimate_R, from_matrix, make_loss, run_optimiser, with_Q
-from ._common import simulated_record, write_json, write_text
+from ._common import simulated_record, write_study
 from ._figures import em_figures
 from ._tables import em_table
 from .sizes import em_settings
@@ -185,8 +184,5 @@ def _summary(m: MethodResult) -> dict:
 def _write(result: EMStudyResult, out: str) -> tuple[str, ...]:
     data = {k: getattr(result, k) for k in ("size", "starts", "samples", "start_log10_spread")}
     data["summary"] = {name: _summary(m) for name, m in result.methods.items()}
-    files = [
-        write_text(os.path.join(out, "em.md"), format_table(result) + "\n"),
-        write_json(os.path.join(out, "em.json"), data),
-    ]
-    return tuple(files + em_figures(result, out))
+    return write_study(out, ("em.md", format_table(result) + "\n"), ("em.json", data),
+                       lambda: em_figures(result, out))  # fmt: skip

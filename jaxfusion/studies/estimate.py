@@ -8,6 +8,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .. import io as jio
+from .._files import atomic_write
 from ..models import tcp_from_states
 from ..robot.params import TwoLinkFlexible
 from ._common import observer_spec, run_observer
@@ -57,10 +58,10 @@ def estimate_from_file(
         qa0 = np.asarray(rec.y[seen[0], 0:2])
     xs = run_observer(spec, robot, Ts, rec, bias, qa0)
     p = np.asarray(tcp_from_states(robot, xs))
-    os.makedirs(out, exist_ok=True)
     csv = os.path.join(out, "tcp_estimate.csv")
-    np.savetxt(csv, np.column_stack([rec.t, p]), delimiter=",", header="t,tcp_x,tcp_z",
-               comments="", fmt="%.10g")  # fmt: skip
+    with atomic_write(csv) as fh:
+        np.savetxt(fh, np.column_stack([rec.t, p]), delimiter=",", header="t,tcp_x,tcp_z",
+                   comments="", fmt="%.10g")  # fmt: skip
     rmse = emax = None
     if rec.tcp is not None:
         e = 1000 * np.linalg.norm(p - rec.tcp, axis=1)

@@ -18,7 +18,6 @@ OBS6    linear observer (poles)    4: linear, acceleration input
 
 from __future__ import annotations
 
-import os
 from typing import NamedTuple
 
 import jax
@@ -36,8 +35,7 @@ from ._common import (
     run_observer,
     simulated_record,
     tcp_errors,
-    write_json,
-    write_text,
+    write_study,
 )
 from ._figures import observer_figures
 from ._tables import observers_table
@@ -221,8 +219,5 @@ format_table = observers_table
 
 def _write(result: ObserverStudyResult, out: str) -> tuple[str, ...]:
     data = {k: v for k, v in result._asdict().items() if k not in ("traces", "files")}
-    files = [
-        write_text(os.path.join(out, "observers.md"), format_table(result) + "\n"),
-        write_json(os.path.join(out, "observers.json"), data),
-    ]
-    return tuple(files + observer_figures(result, out))
+    return write_study(out, ("observers.md", format_table(result) + "\n"), ("observers.json", data),
+                       lambda: observer_figures(result, out))  # fmt: skip

@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 
+from ._common import write_text
 from ._tables import (
     calibration_table,
     covariance_table,
@@ -117,7 +118,8 @@ def _figures(out, files) -> list[str]:
 
 
 def run_demo(out: str, size: str = "small", *, timing: bool = True) -> str:
-    """Run every study into ``out`` and write ``out/report.md``; returns the report's path.
+    """Run every study into ``out`` and write ``out/report.md`` last (so a report on disk
+    means a finished run); returns the report's path.
 
     Args:
         out: output folder.
@@ -175,7 +177,4 @@ def run_demo(out: str, size: str = "small", *, timing: bool = True) -> str:
     S += [calibration_table(r) + "\n", *_figures(out, r.files)]
 
     S.append(f"\n---\nTotal run time {time.time() - t0:.0f} s.\n")
-    path = os.path.join(out, "report.md")
-    with open(path, "w", encoding="utf-8") as fh:
-        fh.write("\n".join(S))
-    return path
+    return write_text(os.path.join(out, "report.md"), "\n".join(S))  # last: the run is complete
