@@ -22,7 +22,8 @@ def as_array(name: str, x, ndim: int | None = None, shape: tuple | None = None):
     """Convert ``x`` to a JAX array and check its rank and (partial) shape.
 
     ``shape`` may contain ``None`` for free dimensions.  Raises ``ValueError`` naming
-    ``name`` and the expected shape.
+    ``name`` and the expected shape, or naming ``name`` for a complex array (every array in
+    the package is real).
     """
     if x is None:
         raise ValueError(f"{name} must be an array, got None")
@@ -30,6 +31,8 @@ def as_array(name: str, x, ndim: int | None = None, shape: tuple | None = None):
         a = jnp.asarray(x)
     except TypeError as e:  # pragma: no cover - exotic inputs
         raise ValueError(f"{name} must be array-like, got {type(x).__name__}") from e
+    if jnp.issubdtype(a.dtype, jnp.complexfloating):  # a cast would drop the imaginary part
+        raise ValueError(f"{name} must be real, got dtype {a.dtype}")
     if shape is not None:
         ndim = len(shape)
     if ndim is not None and a.ndim != ndim:
@@ -39,6 +42,15 @@ def as_array(name: str, x, ndim: int | None = None, shape: tuple | None = None):
         for got, want in zip(a.shape, shape, strict=True):
             if want is not None and got != want:
                 raise ValueError(f"{name} must have shape {_fmt(shape)}, got {tuple(a.shape)}")
+    return a
+
+
+def as_float_array(name: str, x, ndim: int | None = None, shape: tuple | None = None):
+    """:func:`as_array`, with integer and boolean arrays converted to the default float dtype
+    (JAX's differentiation and the filters' matrix algebra need floating point)."""
+    a = as_array(name, x, ndim=ndim, shape=shape)
+    if not jnp.issubdtype(a.dtype, jnp.inexact):
+        a = a.astype(jnp.result_type(float))
     return a
 
 

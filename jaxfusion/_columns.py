@@ -3,8 +3,8 @@
 The one reader behind :func:`jaxfusion.io.read_log` and
 :func:`jaxfusion.calibration.load_calibration_data`.  Every malformed input (a missing file,
 a directory, an empty, truncated or foreign file, pickled data, a non-numeric cell, a row
-with fewer or more fields than the header, a duplicated column, a 2-D array where a column
-belongs) raises a one-line ``ValueError`` that names the file and, where there is one, the
+with fewer or more fields than the header, a CSV file whose last line has no line end (cut
+short), a duplicated column, a 2-D array where a column belongs) raises a one-line ``ValueError`` that names the file and, where there is one, the
 column, whatever the format library raises underneath: the command line turns exactly
 ``ValueError`` into ``jaxfusion: error: ...``.
 
@@ -169,6 +169,7 @@ def _read_mat(out: Columns, keys: set[str]) -> dict[str, np.ndarray]:
 
 def _read_csv(out: Columns, keys: set[str]) -> dict[str, np.ndarray]:
     try:
+        _refuse_cut_end(out)
         with open(out.path, encoding="utf-8-sig") as fh:  # -sig: skip a byte-order mark
             if out.sections:
                 tables = _sections(out, enumerate(fh.read().splitlines(), start=1))
@@ -184,6 +185,20 @@ def _read_csv(out: Columns, keys: set[str]) -> dict[str, np.ndarray]:
         if any(k in keys for k in names):
             arrays.update(_table(out, names, hline, rows, keys))
     return arrays
+
+
+def _refuse_cut_end(out: Columns) -> None:
+    """Every writer ends a CSV file with a line end; without one, the last row may be cut
+    inside a number (``1.2345`` -> ``1.2``), which no parser can tell from a complete row."""
+    with open(out.path, "rb") as fh:
+        if fh.seek(0, os.SEEK_END) == 0:
+            return  # an empty file: reported as such below
+        fh.seek(-1, os.SEEK_END)
+        if fh.read(1) not in (b"\n", b"\r"):
+            raise out.error(
+                "the last line has no line end, so the file may be cut short (an interrupted "
+                "write?); if its last row is complete, end it with a newline"
+            )
 
 
 def _strip(line: str) -> str:

@@ -17,6 +17,8 @@ import argparse
 import sys
 import time
 
+from ._files import check_output_dir
+
 
 def _x64():
     import jax
@@ -75,58 +77,150 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="jaxfusion", description=__doc__.split("\n")[0])
-    sub = p.add_subparsers(dest="command", required=True)
+_DEFAULTS = " (default: %(default)s)"
+_FORMATS = (
+    "The log format (columns t, tau1, tau2, qm1, qm2, acc_x, acc_z; optional qref1, qref2,\n"
+    "tcp_x, tcp_z, eval) is documented in docs/formats.md and in help(jaxfusion.io)."
+)
+_SIZES = ("tiny", "small", "full")
+SEED_MAX = 2**31 - 1
 
-    s = sub.add_parser("simulate", help="simulate a scenario and write its log and figure")
-    s.add_argument("--scenario", default="SIM1", help="SIM1, SIM2 or SIM3")
-    s.add_argument("--out", default="out/simulate", help="output folder")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--size", choices=("tiny", "small", "full"), default="small",
-                   help="path: a short one (tiny) or the pentagon (small, full)")  # fmt: skip
+
+class _UsageError(Exception):
+    """An argparse error, to be reported as the one-line ``jaxfusion: error: ...``."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """``argparse`` whose errors are the one line every other error is (status 2), not
+    ``usage: ...`` and a second line; ``--help`` shows each option's default."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", argparse.RawDescriptionHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message):
+        raise _UsageError(f"{message} (see '{self.prog} --help')")
+
+
+def _seed(text: str) -> int:
+    try:
+        seed = int(text)
+    except ValueError:
+        seed = -1
+    if not 0 <= seed <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"must be an integer from 0 to {SEED_MAX}, got {text!r}")
+    return seed
+
+
+def _observers_epilog() -> str:
+    from .studies._common import OBSERVERS
+
+    rows = [f"  {s.name}  {s.label} ({s.model.replace('_', ' ')})" for s in OBSERVERS]
+    return "observers:\n" + "\n".join(rows) + "\n\n" + _FORMATS
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="jaxfusion",
+        description=__doc__.split("\n")[0],
+        epilog="Errors: one line 'jaxfusion: error: ...' on stderr, exit status 2.",
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    s = sub.add_parser(
+        "simulate", help="simulate a scenario and write its log and figure", epilog=_FORMATS
+    )
+    s.add_argument("--scenario", default="SIM1", help="SIM1, SIM2 or SIM3" + _DEFAULTS)
+    s.add_argument("--out", default="out/simulate", help="output folder" + _DEFAULTS)
+    s.add_argument("--seed", type=_seed, default=0, help="noise seed" + _DEFAULTS)
+    s.add_argument(
+        "--size",
+        choices=_SIZES,
+        default="small",
+        help="path: a short one (tiny) or the pentagon (small, full)" + _DEFAULTS,
+    )
     s.set_defaults(fn=cmd_simulate)
 
-    e = sub.add_parser("estimate", help="run an observer on a recorded log")
+    e = sub.add_parser(
+        "estimate", help="run an observer on a recorded log", epilog=_observers_epilog()
+    )
     e.add_argument("--data", required=True, help="log file (.npz, .csv or .mat)")
-    e.add_argument("--observer", default="OBS1", help="OBS1 .. OBS6")
+    e.add_argument("--observer", default="OBS1", help="OBS1 .. OBS6 (below)" + _DEFAULTS)
     e.add_argument("--bias", action="store_true", help="add bias states to the model")
-    e.add_argument("--out", default="out/estimate")
+    e.add_argument("--out", default="out/estimate", help="output folder" + _DEFAULTS)
     e.set_defaults(fn=cmd_estimate)
 
-    c = sub.add_parser("calibrate", help="calibrate an accelerometer from a recorded experiment")
+    c = sub.add_parser(
+        "calibrate",
+        help="calibrate an accelerometer from a recorded experiment",
+        epilog="The experiment format is documented in docs/formats.md and in "
+        "help(jaxfusion.calibration.io).",
+    )
     c.add_argument("--data", required=True, help="experiment file (.csv, .npz or .mat)")
     c.set_defaults(fn=cmd_calibrate)
 
-    st = sub.add_parser("study", help="run one of the seed's studies")
+    st = sub.add_parser("study", help="run one of the seed's studies", epilog=_observers_epilog())
     st.add_argument("name", help="observers, covariance, em or calibration")
-    st.add_argument("--scenario", default="SIM1", help="SIM1, SIM2 or SIM3 (observers study)")
-    st.add_argument("--out", default=None, help="output folder (default out/<study>)")
-    st.add_argument("--size", choices=("tiny", "small", "full"), default="small")
-    st.add_argument("--seed", type=int, default=0)
-    st.add_argument("--no-timing", dest="timing", action="store_false",
-                    help="observers study: do not time the online steps")  # fmt: skip
+    st.add_argument(
+        "--scenario", default="SIM1", help="SIM1, SIM2 or SIM3 (observers study)" + _DEFAULTS
+    )
+    st.add_argument("--out", default=None, help="output folder (default: out/<study>)")
+    st.add_argument("--size", choices=_SIZES, default="small", help="problem size" + _DEFAULTS)
+    st.add_argument("--seed", type=_seed, default=0, help="noise seed" + _DEFAULTS)
+    st.add_argument(
+        "--no-timing",
+        dest="timing",
+        action="store_false",
+        help="observers study: do not time the online steps",
+    )
     st.set_defaults(fn=cmd_study)
 
     d = sub.add_parser("demo", help="run the seed's studies at a modest size, write a report")
-    d.add_argument("--out", default="demo_out")
-    d.add_argument("--size", choices=("tiny", "small", "full"), default="small")
-    d.add_argument("--no-timing", dest="timing", action="store_false",
-                   help="do not time the observers' online steps")  # fmt: skip
+    d.add_argument("--out", default="demo_out", help="output folder" + _DEFAULTS)
+    d.add_argument("--size", choices=_SIZES, default="small", help="problem size" + _DEFAULTS)
+    d.add_argument(
+        "--no-timing",
+        dest="timing",
+        action="store_false",
+        help="do not time the observers' online steps",
+    )
     d.set_defaults(fn=cmd_demo)
     return p
 
 
+def _one_line(e: BaseException) -> str:
+    """The first line of an error's message (an ``OSError`` with its file name)."""
+    if isinstance(e, OSError) and e.strerror:
+        msg = f"{e.filename}: {e.strerror}" if e.filename else e.strerror
+    else:
+        msg = str(e).strip()
+    return msg.splitlines()[0] if msg else type(e).__name__
+
+
+def _fail(msg: str) -> int:
+    print(f"jaxfusion: error: {msg}", file=sys.stderr)
+    return 2
+
+
+def _check_out(args) -> None:
+    """A folder that cannot be written is an error before anything is computed."""
+    if hasattr(args, "out"):
+        check_output_dir("out" if args.out is None else args.out)
+
+
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Run the command line on ``argv`` (default ``sys.argv[1:]``); returns the exit status:
+    0, or 2 after printing one line ``jaxfusion: error: ...`` to stderr for bad input."""
+    try:
+        args = build_parser().parse_args(argv)
+    except _UsageError as e:
+        return _fail(str(e))
     _x64()
     try:
+        _check_out(args)
         return int(args.fn(args) or 0)
-    except ValueError as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        print(f"jaxfusion: error: {msg}", file=sys.stderr)
-        return 2
+    except (ValueError, OSError, ImportError) as e:
+        return _fail(_one_line(e))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 
-from ._checks import as_array, check_spd
+from ._checks import as_float_array, check_finite, check_spd
 from ._types import Array, Float
 
 __all__ = [
@@ -54,7 +54,8 @@ class NonlinearGaussianSSM(eqx.Module):
         P0: prior covariance of ``x_0``, ``(nx, nx)``, symmetric positive definite.
         G: optional noise map ``G(x) -> (nx, nv)``; ``None`` means identity (``nv == nx``).
 
-    The constructor checks shapes always and symmetry/definiteness when the arrays are
+    The constructor converts integer arrays to floating point, refuses complex ones, checks
+    shapes always and finiteness (``m0``) and symmetry/definiteness when the arrays are
     concrete, raising ``ValueError`` naming the offending argument.  ``eqx.tree_at`` replaces
     fields without re-running the checks; the filters call :meth:`check` on entry.
 
@@ -83,10 +84,10 @@ class NonlinearGaussianSSM(eqx.Module):
         self.f = f
         self.h = h
         self.G = G
-        self.m0 = as_array("m0", m0, ndim=1)
-        self.P0 = as_array("P0", P0, ndim=2)
-        self.Q = as_array("Q", Q, ndim=2)
-        self.R = as_array("R", R, ndim=2)
+        self.m0 = as_float_array("m0", m0, ndim=1)
+        self.P0 = as_float_array("P0", P0, ndim=2)
+        self.Q = as_float_array("Q", Q, ndim=2)
+        self.R = as_float_array("R", R, ndim=2)
         self.check()
 
     # -- sizes -------------------------------------------------------------------------
@@ -107,8 +108,10 @@ class NonlinearGaussianSSM(eqx.Module):
 
     # -- validation --------------------------------------------------------------------
     def check(self) -> NonlinearGaussianSSM:
-        """Validate shapes (always) and covariance values (when concrete); return self."""
+        """Validate shapes (always) and values (when concrete: ``m0`` finite, covariances
+        symmetric positive (semi)definite); return self."""
         nx = self.m0.shape[0]
+        check_finite("m0", self.m0)
         check_spd("P0", self.P0, nx)
         check_spd("R", self.R)
         check_spd("Q", self.Q, semi=True)

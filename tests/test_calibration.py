@@ -433,35 +433,35 @@ def test_io_csv_missing_and_malformed_columns(tmp_path):
         ",".join(f for i, f in enumerate(ln.split(",")) if i != j) if hs <= k < hs + 7 else ln
         for k, ln in enumerate(lines)
     ]
-    path.write_text("\n".join(cut))
+    path.write_text("\n".join(cut) + "\n")
     _one_line_error(path, "missing column 'gy' of the static table")
     # a non-number in acc_x
     bad = list(lines)
     fields = bad[hs + 2].split(",")
     fields[cols.index("acc_x")] = "abc"
     bad[hs + 2] = ",".join(fields)
-    path.write_text("\n".join(bad))
+    path.write_text("\n".join(bad) + "\n")
     _one_line_error(path, "column 'acc_x' of the static table is not numeric: 'abc' on line")
     # a missing rotation column
     hr = lines.index("[rotation]") + 1
     bad = list(lines)
     bad[hr] = bad[hr].replace("q3", "q7")
-    path.write_text("\n".join(bad))
+    path.write_text("\n".join(bad) + "\n")
     _one_line_error(path, "missing column 'q3' of the rotation table")
     # non-integer pose index, non-finite value, ragged row
     bad = list(lines)
     bad[hs + 1] = "0.5" + bad[hs + 1][1:]
-    path.write_text("\n".join(bad))
+    path.write_text("\n".join(bad) + "\n")
     _one_line_error(path, "column 'pose' of the static table must hold integer indices")
     bad = list(lines)
     fields = bad[hr + 1].split(",")
     fields[1] = "nan"
     bad[hr + 1] = ",".join(fields)
-    path.write_text("\n".join(bad))
+    path.write_text("\n".join(bad) + "\n")
     _one_line_error(path, "column 'time' of the rotation table contains NaN or inf")
     bad = list(lines)
     bad[hs + 1] += ",1.0"
-    path.write_text("\n".join(bad))
+    path.write_text("\n".join(bad) + "\n")
     _one_line_error(path, "fields")
 
 

@@ -64,8 +64,8 @@ def _csv_lines(cols, section):
     return ([f"[{section}]"] if section else []) + [",".join(header)] + rows
 
 
-def _write_csv(path, cols, section, edit=lambda lines: lines):
-    path.write_text("\n".join(edit(_csv_lines(cols, section))) + "\n")
+def _write_csv(path, cols, section, edit=lambda lines: lines, end="\n"):
+    path.write_text("\n".join(edit(_csv_lines(cols, section))) + end)
 
 
 def _npz_bytes(cols):
@@ -150,6 +150,9 @@ def _make(case, tmp, cols, key, section):
 
         elif case == "cut last row":
             edit = lambda lines: lines[:-1] + [lines[-1][: len(lines[-1]) // 2]]
+        elif case == "cut inside the last number":  # no line end: a write cut short
+            _write_csv(path, cols, section, lambda lines: lines[:-1] + [lines[-1][:-3]], end="")
+            return path, False
         elif case == "duplicated csv column":  # the column again at the end of each line
             h = 1 if section else 0  # the header line
             edit = lambda lines: lines[:h] + [ln + "," + ln.split(",")[i] for ln in lines[h:]]
@@ -174,6 +177,7 @@ CASES = [
     "text saved as mat",
     "non-numeric cell",
     "cut last row",
+    "cut inside the last number",
     "duplicated csv column",
 ]
 

@@ -151,6 +151,29 @@ def _table(cols: Columns, table: str) -> dict[str, np.ndarray]:
     return out
 
 
+OUTLIER_FACTOR = 100.0  # a reading this many times the median one is a corrupt sample
+MAX_ANGLE = 1000.0  # [rad]; about 160 turns: beyond it a joint angle is no reading
+
+
+def _refuse_outliers(cols: Columns, table: str, acc: np.ndarray, q: np.ndarray | None = None):
+    """A finite but absurd value (``1e300``) would otherwise surface as a wrong diagnosis
+    deep in the fit ("collinear gravity directions") or as a result of inf."""
+    size = np.abs(acc).max(axis=1)  # not the norm: squaring 1e300 overflows
+    med = float(np.median(size))
+    k, j = np.unravel_index(int(np.argmax(np.abs(acc))), acc.shape)
+    if size[k] > OUTLIER_FACTOR * max(med, np.finfo(float).tiny):
+        raise cols.error(
+            f"column 'acc_{'xyz'[j]}' of the {table} table: {acc[k, j]:.3g} m/s^2 in row {k} "
+            f"is over {OUTLIER_FACTOR:g} times the median reading ({med:.3g}; a corrupt sample?)"
+        )
+    if q is not None and np.any(np.abs(q) > MAX_ANGLE):
+        k, j = np.unravel_index(int(np.argmax(np.abs(q))), q.shape)
+        raise cols.error(
+            f"column 'q{j + 1}' of the {table} table: {q[k, j]:.3g} rad in row {k} is beyond "
+            f"{MAX_ANGLE:g} rad (not a joint angle)"
+        )
+
+
 def _has(cols: Columns, table: str) -> bool:
     return any(k.startswith(table + "_") for k in cols.arrays)
 
@@ -160,6 +183,7 @@ def _assemble(cols: Columns) -> CalibrationData:
         raise cols.error("no static table (a [static] section or static_* arrays) found")
     st = _table(cols, "static")
     acc = np.stack([st["acc_x"], st["acc_y"], st["acc_z"]], axis=1)
+    _refuse_outliers(cols, "static", acc)
     up = np.stack([st["gx"], st["gy"], st["gz"]], axis=1)
     norm = np.linalg.norm(up, axis=1)
     if np.any(norm == 0):
@@ -172,11 +196,14 @@ def _assemble(cols: Columns) -> CalibrationData:
     )
     if _has(cols, "rotation"):
         ro = _table(cols, "rotation")
+        ro_q = np.stack([ro[f"q{i}"] for i in range(1, 7)], axis=1)
+        ro_acc = np.stack([ro["acc_x"], ro["acc_y"], ro["acc_z"]], axis=1)
+        _refuse_outliers(cols, "rotation", ro_acc, ro_q)
         data.update(
             rotation_config=ro["config"].astype(np.int64),
             rotation_time=ro["time"],
-            rotation_q=np.stack([ro[f"q{i}"] for i in range(1, 7)], axis=1),
-            rotation_acc=np.stack([ro["acc_x"], ro["acc_y"], ro["acc_z"]], axis=1),
+            rotation_q=ro_q,
+            rotation_acc=ro_acc,
         )
     if _has(cols, "dh"):
         dh = _table(cols, "dh")
@@ -200,8 +227,9 @@ def load_calibration_data(path: str | os.PathLike) -> CalibrationData:
     Raises:
         ValueError: one line naming the file (and the table and column) for a missing or
             malformed file or column (see :mod:`jaxfusion._columns`: unreadable, pickled,
-            non-numeric, 2-D, duplicated, non-finite, wrong length, non-integer index), or
-            an unsupported suffix.
+            non-numeric, 2-D, duplicated, non-finite, wrong length, non-integer index), an
+            accelerometer reading over ``OUTLIER_FACTOR`` times the median one or a joint
+            angle beyond ``MAX_ANGLE`` (a corrupt sample), or an unsupported suffix.
         ImportError: for ``.mat`` without scipy.
     """
     return _assemble(read_columns(path, _KEYS, sections=tuple(_TABLES)))

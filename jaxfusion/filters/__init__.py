@@ -14,10 +14,17 @@
 - :func:`pf_online`, :class:`OnlinePF`: that step compiled ahead of time, model frozen in.
 - :func:`place_poles`, :func:`design_observer`, :func:`linear_observer`,
   :func:`observer_init`, :func:`observer_step`: the linear pole-placement observer (OBS6).
+- :func:`check_finite`, :func:`first_nonfinite`, :class:`DivergenceError`: whether a run
+  diverged.  No filter stops or warns on its own: a diverged run (a wild input, a sample time
+  beyond the model's stability limit, a bad prior) returns NaN or inf means and covariances
+  from some sample on, and ``check_finite(result)`` raises a ``ValueError`` naming the first.
 """
 
 from ._core import measurement_update as measurement_update
 from ._core import predict as predict
+from ._divergence import DivergenceError as DivergenceError
+from ._divergence import check_finite as check_finite
+from ._divergence import first_nonfinite as first_nonfinite
 from ._ekf import EKFState as EKFState
 from ._ekf import OnlineEKF as OnlineEKF
 from ._ekf import ekf as ekf

@@ -159,6 +159,8 @@ def ekf(
             ``q_scale``, non-symmetric or non-positive-definite ``Q``, ``R``, ``P0``, ``Rs``.
 
     Jitted internally (``eqx.filter_jit``) and safe under ``jit``, ``vmap`` and ``grad``.
+    A diverged run is not an error here: its means and covariances are NaN or inf from some
+    sample on; :func:`~jaxfusion.filters.check_finite` finds the first such sample.
     """
     model, ys, us, q_scale, Rs = prepare(model, ys, us, q_scale, Rs)
     return _ekf_jit(model, ys, us, q_scale, Rs)

@@ -133,6 +133,8 @@ def eks(
 
     The one-step predicted covariances must be positive definite (they are whenever ``Q`` is,
     or ``F_k`` is nonsingular).  Jitted internally; safe under ``jit``, ``vmap`` and ``grad``.
+    A diverged run is not an error here: its means and covariances are NaN or inf from some
+    sample on; :func:`~jaxfusion.filters.check_finite` finds the first such sample.
     """
     model, ys, us, q_scale, Rs = prepare(model, ys, us, q_scale, Rs, min_len=2)
     return _eks_jit(model, ys, us, q_scale, Rs)

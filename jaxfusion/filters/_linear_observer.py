@@ -191,7 +191,8 @@ def linear_observer(
 
     Returns:
         ``(N, nx)`` estimates: ``xhat_{k|k}`` (``form="current"``) or ``xhat_{k|k-1}``
-        (``form="predictor"``).
+        (``form="predictor"``).  A diverged run is not an error here: its estimates are NaN
+        or inf from some sample on; :func:`~jaxfusion.filters.check_finite` finds the first.
     """
     obs = _check_obs(obs)
     dtype = obs.F.dtype

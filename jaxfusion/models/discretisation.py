@@ -12,29 +12,34 @@ discretisation, and is excluded).  :func:`stability_limit` bisects for the large
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..robot.dynamics import state_derivative
+from ..robot.dynamics import state_derivative, static_state
 from ..robot.params import TwoLinkFlexible
 from ..ssm import euler, rk4
 
 DEFAULT_POINTS = ((1.2, -1.5, 0.0), (0.9, -1.9, 0.3), (1.5, -1.2, -0.3), (0.3, -0.5, 0.1))
 
 
-def _linearisation(robot, point):
-    qa = jnp.asarray(point[:2], dtype=float)
-    w = float(point[2])
-    from ..robot.dynamics import static_state
+@eqx.filter_jit
+def _linearisations(robot, points):
+    """``d xdot / dx`` at each operating point of ``points`` ``(P, 3)``: ``(P, 8, 8)``, in
+    one compiled call (the command line checks a log's sample time with it)."""
 
-    x = static_state(robot, qa).at[4:8].set(w)
-    return np.asarray(jax.jacfwd(lambda z: state_derivative(robot, z, jnp.zeros(2)))(x))
+    def one(point):
+        x = static_state(robot, point[:2]).at[4:8].set(point[2])
+        return jax.jacfwd(lambda z: state_derivative(robot, z, jnp.zeros(2, z.dtype)))(x)
+
+    return jax.vmap(one)(points)
 
 
 def _stable_eigenvalues(robot, points):
     points = DEFAULT_POINTS if points is None else points
-    lams = [np.linalg.eigvals(_linearisation(robot, p)) for p in points]
+    jac = np.asarray(_linearisations(robot, jnp.asarray(points, dtype=float)))
+    lams = [np.linalg.eigvals(a) for a in jac]
     return np.concatenate([lam[lam.real < -1e-9] for lam in lams])
 
 

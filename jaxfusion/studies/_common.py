@@ -53,23 +53,39 @@ def build_model(spec: ObserverSpec, robot, Ts, bias: bool, qa0):
     return BUILDERS[spec.model](robot, Ts, bias=bias, qa0=qa0)
 
 
-def run_observer(spec: ObserverSpec, robot, Ts, record, bias: bool, qa0, key=None, opts=None):
-    """State estimates ``(N, nx)`` of observer ``spec`` on ``record`` (a log)."""
+def observer_result(spec: ObserverSpec, robot, Ts, record, bias: bool, qa0, key=None, opts=None):
+    """The estimator's whole result on ``record`` (a log): a :class:`~jaxfusion.FilterResult`
+    (EKF), :class:`~jaxfusion.SmootherResult` (EKS), particle-filter result, or the linear
+    observer's ``(N, nx)`` estimates."""
     opts = {} if opts is None else dict(opts)
     model = build_model(spec, robot, Ts, bias, qa0)
     ys, us = model_data(spec.model, robot, Ts, record)
     if spec.estimator == "ekf":
-        return ekf(model, ys, us).filtered_means
+        return ekf(model, ys, us)
     if spec.estimator == "eks":
-        return eks(model, ys, us).smoothed_means
+        return eks(model, ys, us)
     if spec.estimator == "pf":
         key = jax.random.PRNGKey(0) if key is None else key
         n = int(opts.get("num_particles", 300))
-        return particle_filter(model, ys, us, key, n, proposal="ekf", linearise_at="mean").means
+        return particle_filter(model, ys, us, key, n, proposal="ekf", linearise_at="mean")
     if spec.estimator == "linear":
         obs = linear_observer_from_model(model, us.shape[1], Ts=Ts)
         return linear_observer(obs, ys, us)
     raise ValueError(f"unknown estimator {spec.estimator!r}")
+
+
+_MEANS = {"ekf": "filtered_means", "eks": "smoothed_means", "pf": "means"}
+
+
+def state_estimates(spec: ObserverSpec, result):
+    """The state estimates ``(N, nx)`` in an :func:`observer_result`."""
+    return result if spec.estimator == "linear" else getattr(result, _MEANS[spec.estimator])
+
+
+def run_observer(spec: ObserverSpec, robot, Ts, record, bias: bool, qa0, key=None, opts=None):
+    """State estimates ``(N, nx)`` of observer ``spec`` on ``record`` (a log)."""
+    result = observer_result(spec, robot, Ts, record, bias, qa0, key, opts)
+    return state_estimates(spec, result)
 
 
 def tcp_errors(p_hat, p_true, mask) -> tuple[np.ndarray, float, float]:

@@ -99,7 +99,9 @@ def particle_filter(
     Returns:
         :class:`ParticleFilterResult` with ``means (N, nx)``, ``covs (N, nx, nx)`` (weighted,
         of ``p(x_k | y_0..y_k)``), ``ess (N,)``, the scalar ``log_likelihood`` estimate and
-        ``resampled (N,)``.
+        ``resampled (N,)``.  A diverged run is not an error here: its means and covariances
+        are NaN or inf from some sample on; :func:`~jaxfusion.filters.check_finite` finds the
+        first.
 
     Raises:
         ValueError: naming the argument: ``num_particles < 1``, an unknown ``proposal``,
