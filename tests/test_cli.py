@@ -20,6 +20,7 @@ import jaxfusion.calibration as cal
 from jaxfusion import io as jio
 from jaxfusion.cli import main
 from jaxfusion.robot.params import TwoLinkFlexible
+from jaxfusion.studies._tables import observers_table
 
 SECTIONS = (
     "## 1. Simulation (SIM1–SIM3)",
@@ -107,22 +108,42 @@ def test_simulate(demo, tmp_path):
     assert out.startswith(f"SIM2: {rec.t.shape[0]} samples")
 
 
-def test_study_observers_with_timing(demo, tmp_path):
-    """``study observers`` (online steps timed) gives the demo's errors to the last digit;
-    the real-time factor is Ts / (µs per step) and the offline smoother has no timing."""
+def test_study_observers(demo, tmp_path):
+    """``study observers`` gives the demo's errors to the last digit and prints its table."""
     d, _ = demo
     rc, out, err = run_cli(["study", "observers", "--scenario", "SIM1", "--size", "tiny",
-                            "--out", str(tmp_path)])  # fmt: skip
+                            "--no-timing", "--out", str(tmp_path)])  # fmt: skip
     assert rc == 0, err
     ours = json.loads((tmp_path / "observers.json").read_text())
     demo_rows = json.loads((d / "observers/SIM1/observers.json").read_text())["rows"]
     assert [r["rmse_mm"] for r in ours["rows"]] == [r["rmse_mm"] for r in demo_rows]
-    for r in ours["rows"]:
-        if r["rmse_mm"] is None or r["observer"] == "OBS2":
-            assert r["us_per_step"] is None and r["realtime_factor"] is None
+    assert (tmp_path / "observers.md").read_text() in out
+    assert "| OBS2 | EKS, model 1 | no |" in out
+
+
+def test_observer_timing(demo):
+    """With timing on (the CLI's default), the real-time factor is Ts / (µs per step) and the
+    offline smoother has no timing.  One observer per online stepper (EKF, particle filter,
+    linear observer) and the smoother: each timed observer compiles its own online step, so
+    all twelve rows would only repeat these; the errors are the demo's all the same."""
+    from jaxfusion.studies import observers as obs
+    from jaxfusion.studies.sizes import observer_path
+
+    d, _ = demo
+    specs = [s for s in obs.OBSERVERS if s.name in ("OBS1", "OBS2", "OBS4", "OBS6")]
+    r = obs.observer_study("SIM1", seed=0, path=observer_path("tiny"), observers=specs,
+                           biases=(False,), timing=True, progress=False)  # fmt: skip
+    demo_rows = json.loads((d / "observers/SIM1/observers.json").read_text())["rows"]
+    want = {x["observer"]: x["rmse_mm"] for x in demo_rows if not x["bias"]}
+    assert [x.observer for x in r.rows] == ["OBS1", "OBS2", "OBS4", "OBS6"]
+    for x in r.rows:
+        assert x.rmse_mm == want[x.observer], x.observer
+        if x.observer == "OBS2":
+            assert x.us_per_step is None and x.realtime_factor is None
         else:
-            assert r["realtime_factor"] == pytest.approx(1e6 * ours["Ts"] / r["us_per_step"])
-    assert "| OBS2 | EKS, model 1 | no |" in out and "| offline |" in out
+            assert x.us_per_step > 0
+            assert x.realtime_factor == pytest.approx(1e6 * r.Ts / x.us_per_step)
+    assert "| offline |" in observers_table(r)
 
 
 @pytest.mark.parametrize(
@@ -181,5 +202,5 @@ def test_errors_exit_2_with_one_line(tmp_path):
     assert_cli_error(rc, out, err, "study must be one of")
     rc, out, err = run_cli(["estimate", "--data", str(tmp_path / "none.npz")])
     assert_cli_error(rc, out, err, "not found")
-    with pytest.raises(SystemExit):  # argparse rejects a size it does not know
-        run_cli(["demo", "--size", "huge"])
+    rc, out, err = run_cli(["demo", "--size", "huge"])  # argparse's error, one line too
+    assert_cli_error(rc, out, err, "--size: invalid choice: 'huge'")

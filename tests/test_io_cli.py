@@ -19,8 +19,10 @@ import jaxfusion.models as M
 from jaxfusion import io as jio
 from jaxfusion.cli import main
 from jaxfusion.filters import ekf
-from jaxfusion.sim import Path, get_scenario, make_trajectory, simulate
+from jaxfusion.sim import get_scenario
+from jaxfusion.studies._common import simulated_record
 from jaxfusion.studies.estimate import estimate_from_file
+from jaxfusion.studies.sizes import observer_path
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -30,13 +32,9 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # ---------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def short_log():
-    """A SIM1 record along a short two-move path (~2500 samples)."""
-    sc = get_scenario("SIM1")
-    c = np.array([1.6, 0.6])
-    pts = c + np.array([[-0.10, 0.08], [0.08, 0.10], [0.10, -0.06]])
-    path = Path(points=pts, speed=0.6, t_before=0.05, t_after=0.1)
-    traj = make_trajectory(sc.nominal, sc.Ts, path)
-    return simulate(sc, traj, jax.random.PRNGKey(1))
+    """A SIM1 record along the ``tiny`` path (three moves), noise seed 1: the program that
+    ``simulate --size tiny`` (seed 0, ``cli_sim``) compiles, so it is compiled once."""
+    return simulated_record("SIM1", observer_path("tiny"), 1)[2]
 
 
 def run_cli(argv):
@@ -49,9 +47,9 @@ def run_cli(argv):
 
 @pytest.fixture(scope="module")
 def cli_sim(tmp_path_factory):
-    """``jaxfusion simulate --scenario SIM1`` on the full default path, run once."""
+    """``jaxfusion simulate --scenario SIM1 --size tiny``, run once."""
     d = str(tmp_path_factory.mktemp("simulate"))
-    rc, out, err = run_cli(["simulate", "--scenario", "SIM1", "--out", d])
+    rc, out, err = run_cli(["simulate", "--scenario", "SIM1", "--size", "tiny", "--out", d])
     return SimpleNamespace(rc=rc, out=out, err=err, dir=d)
 
 
@@ -420,7 +418,7 @@ def test_simulate_writes_log_figure_and_summary(cli_sim):
         r"SIM1: (\d+) samples, ([\d.]+) s at Ts = ([\d.]+) ms \((\d+) in the eval", cli_sim.out
     )
     assert m, cli_sim.out
-    assert int(m.group(1)) == a.t.shape[0] > 5000
+    assert int(m.group(1)) == a.t.shape[0] > 1000
     assert float(m.group(2)) == pytest.approx(a.t[-1], abs=1e-3)
     assert float(m.group(3)) == pytest.approx(0.5)
     assert int(m.group(4)) == int(a.eval_mask.sum())

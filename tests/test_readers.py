@@ -220,10 +220,27 @@ def test_the_valid_files_behind_the_cases_read(tmp_path, reader, ext):
         np.testing.assert_array_equal(got.static_pose, cols["static_pose"])
 
 
-@pytest.mark.parametrize("case", ["missing file", "truncated npz", "pickled npz", "cut last row"])
-def test_calibrate_command_exits_2_with_one_line(tmp_path, case):
+@pytest.mark.parametrize(
+    "case", ["missing file", "pickled npz", "cut last row", "cut inside the last number"]
+)
+def test_calibrate_command_exits_2_with_one_line(tmp_path, capsys, case):
+    """In-process (``jaxfusion.cli.main``); the subprocess below proves the same end to end."""
+    from jaxfusion.cli import main
+
     _, columns, key, _, section = READERS["calibration"]
     path, _ = _make(case, tmp_path, columns(), key, section)
+    rc = main(["calibrate", "--data", str(path)])
+    out, err = capsys.readouterr()
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"jaxfusion: error: {path}: "), err
+    assert out == ""
+
+
+def test_calibrate_command_exits_2_with_one_line_in_a_subprocess(tmp_path):
+    _, columns, key, _, section = READERS["calibration"]
+    path, _ = _make("truncated npz", tmp_path, columns(), key, section)
     env = dict(os.environ, PYTHONPATH=REPO + os.pathsep + os.environ.get("PYTHONPATH", ""))
     r = subprocess.run(
         [sys.executable, "-m", "jaxfusion", "calibrate", "--data", str(path)],
