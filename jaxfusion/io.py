@@ -16,7 +16,8 @@ column        required   meaning
 ``eval``      no         1 on the evaluation part of the path, else 0
 ============  =========  ==========================================================
 
-CSV: a header row with these names, comma separated.  NPZ: one 1-D array per column name
+CSV: a header row with these names, comma separated, every line ended (a file whose last line
+has no line end is refused as cut short).  NPZ: one 1-D array per column name
 (never unpickled).  MAT: one variable per column name, a row or column vector (needs scipy).
 """
 
