@@ -7,8 +7,10 @@
     jaxfusion calibrate --data FILE
     jaxfusion demo [--size tiny|small|full] [--no-timing] --out DIR
 
-Errors in the input (a bad scenario name, a malformed data file, ...) print one line
-``jaxfusion: error: ...`` and exit with status 2.  The CLI runs JAX in float64.
+Every error in the input — an unknown command, option or value (argparse's own errors too),
+a malformed data file, an output folder that cannot be written (checked before computing),
+a diverged filter, an ``OSError`` while writing — prints one line ``jaxfusion: error: ...``
+on stderr and exits with status 2.  The CLI runs JAX in float64.
 """
 
 from __future__ import annotations

@@ -6,8 +6,6 @@ import contextlib
 import io as _io
 import os
 import re
-import subprocess
-import sys
 from types import SimpleNamespace
 
 import jax
@@ -389,17 +387,15 @@ def test_estimate_without_reference_and_a_missing_first_sample(short_log, tmp_pa
 # ---------------------------------------------------------------------------------------
 # Command line
 # ---------------------------------------------------------------------------------------
-def test_help_in_a_subprocess():
-    r = subprocess.run(
-        [sys.executable, "-m", "jaxfusion", "--help"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert r.returncode == 0, r.stderr
-    for cmd in ("simulate", "estimate", "study", "demo"):
-        assert cmd in r.stdout
+def test_help_lists_the_commands(capsys):
+    """In-process: ``python -m jaxfusion`` itself runs in tests/test_robustness.py's
+    subprocesses."""
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for cmd in ("simulate", "estimate", "calibrate", "study", "demo"):
+        assert cmd in out
 
 
 def test_simulate_writes_log_figure_and_summary(cli_sim):

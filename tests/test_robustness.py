@@ -330,6 +330,26 @@ def test_every_point_of_a_write_leaves_complete_files(tmp_path, monkeypatch):
     assert [f for f in os.listdir(d) if f.endswith(".part")] == []
 
 
+def test_a_study_writes_its_table_last(tmp_path):
+    """A table on disk means the figures and the data beside it are complete."""
+    from jaxfusion.studies._common import write_study
+
+    def figures():
+        assert os.listdir(tmp_path) == []  # figures first
+        return [_files_write(tmp_path / "a.png", b"png")]
+
+    files = write_study(str(tmp_path), ("t.md", "| x |\n"), ("t.json", {"x": 1}), figures)
+    assert [os.path.basename(f) for f in files] == ["t.md", "t.json", "a.png"]
+    order = sorted(files, key=lambda f: os.stat(f).st_mtime_ns)
+    assert os.path.basename(order[-1]) == "t.md"
+
+
+def _files_write(path, data):
+    with _files.atomic_write(path) as fh:
+        fh.write(data)
+    return str(path)
+
+
 # The child runs ``jaxfusion simulate`` and SIGKILLs itself at the n-th fsync of an output,
 # i.e. with that file's bytes all written to its temporary file but not yet renamed.
 _KILLER = textwrap.dedent(
@@ -410,3 +430,28 @@ def test_complex_arrays_are_refused(name):
         else:
             default = {"Q": np.eye(2), "R": np.eye(2), "m0": np.zeros(2), "P0": np.eye(2)}
             _ssm(**{name: default[name] + 0j})
+
+
+# ---------------------------------------------------------------------------------------
+# Calibration logs: an absurd value is named, not diagnosed as something else
+# ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("key", "match"),
+    [
+        ("static_acc_z", "column 'acc_z' of the static table: 1e\\+300 m/s\\^2 in row 3"),
+        ("rotation_acc_y", "column 'acc_y' of the rotation table: 1e\\+300 m/s\\^2 in row 3"),
+        ("rotation_q2", "column 'q2' of the rotation table: 1e\\+300 rad in row 3"),
+    ],
+)
+def test_calibration_reading_of_1e300_is_named(tmp_path, key, match):
+    """Before: "the gravity directions are collinear" (static) or a position of 1e300 cm
+    printed with exit 0 (rotation)."""
+    import jaxfusion.calibration as cal
+
+    cal.write_calibration_example(tmp_path / "good.npz", duration=0.3)
+    cols = dict(np.load(tmp_path / "good.npz"))
+    cols[key] = cols[key].copy()
+    cols[key][3] = 1e300
+    np.savez(tmp_path / "bad.npz", **cols)
+    with pytest.raises(ValueError, match=match):
+        cal.load_calibration_data(tmp_path / "bad.npz")
