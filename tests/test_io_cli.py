@@ -22,8 +22,6 @@ from jaxfusion.studies._common import simulated_record
 from jaxfusion.studies.estimate import estimate_from_file
 from jaxfusion.studies.sizes import observer_path
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
 
 # ---------------------------------------------------------------------------------------
 # Fixtures
