@@ -4,9 +4,10 @@ The one reader behind :func:`jaxfusion.io.read_log` and
 :func:`jaxfusion.calibration.load_calibration_data`.  Every malformed input (a missing file,
 a directory, an empty, truncated or foreign file, pickled data, a non-numeric cell, a row
 with fewer or more fields than the header, a CSV file whose last line has no line end (cut
-short), a duplicated column, a 2-D array where a column belongs) raises a one-line ``ValueError`` that names the file and, where there is one, the
-column, whatever the format library raises underneath: the command line turns exactly
-``ValueError`` into ``jaxfusion: error: ...``.
+short), a duplicated column, a 2-D array where a column belongs) raises a one-line
+``ValueError`` that names the file and, where there is one, the column, whatever the format
+library raises underneath: the command line turns exactly ``ValueError`` into
+``jaxfusion: error: ...``.
 
 Files with *sections* (the calibration log) hold several tables.  In a CSV file a line
 ``[name]`` starts table ``name`` and is followed by its header; in NPZ and MAT files the
