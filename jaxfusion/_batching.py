@@ -10,10 +10,11 @@ import jax
 __all__ = ["batch_specialised", "one_at_a_time"]
 
 
-def batch_specialised(unbatched, batched):
+def batch_specialised(unbatched, batched, *, derivatives=None):
     """One function from two implementations of it: ``unbatched(*arrays)`` on a single
     instance and ``jax.vmap(batched)`` under ``vmap`` (a ``custom_vmap`` rule); derivatives are
-    ``batched``'s (``jax.jvp``; ``custom_vmap`` alone has none).  Both must return the same
+    those of ``derivatives`` (default ``batched``; ``jax.jvp``, hence also reverse mode:
+    ``custom_vmap`` alone has none).  Both must return the same
     values (a tuple of arrays); they differ in how XLA:CPU runs them — e.g. many independent
     scalar chains, fast in one kernel, against whole-row operations, fast when each row is a
     batch of rows."""
@@ -28,7 +29,7 @@ def batch_specialised(unbatched, batched):
         out = jax.vmap(batched, in_axes=in_axes, axis_size=axis_size)(*xs)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
-    return _with_derivatives_of(by_instance, batched)
+    return _with_derivatives_of(by_instance, batched if derivatives is None else derivatives)
 
 
 def _with_derivatives_of(fn, reference):

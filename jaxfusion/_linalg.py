@@ -58,14 +58,19 @@ def columns_times_rows(A: Array, B: Array) -> Array:
     return out
 
 
-@jax.custom_batching.custom_vmap
-def _mm_unrolled(A, B):
+def _mm_elementwise(A, B):
+    """``A @ B`` as a broadcast product summed over the trailing axis of a rank-2 array: a
+    handful of operations, in the derivatives too (a sum transposes to a broadcast), all of
+    which :func:`~jaxfusion._xla.one_kernel` compiles -- instead of ``k`` slices per factor."""
     if B.ndim == 1:
-        out = A[:, 0] * B[0]
-        for i in range(1, A.shape[1]):
-            out = out + A[:, i] * B[i]
-        return out
-    return columns_times_rows(A, B)
+        return (A * B[None, :]).sum(axis=1)
+    (m, k), n = A.shape, B.shape[1]
+    a = jnp.broadcast_to(A[:, None, :], (m, n, k))
+    b = jnp.broadcast_to(B.T[None, :, :], (m, n, k))
+    return (a * b).reshape(m * n, k).sum(axis=1).reshape(m, n)
+
+
+_mm_unrolled = jax.custom_batching.custom_vmap(_mm_elementwise)
 
 
 @_mm_unrolled.def_vmap
@@ -93,11 +98,12 @@ def _mm_small(A, B):
 
 @_mm_small.defjvp
 def _mm_small_jvp(primals, tangents):
-    # Ordinary matmuls in the tangent, so that reverse mode transposes dots, not a chain of
-    # slices, and compiles quickly.
+    # The elementwise product in the tangent too (not a dot), so that JVPs and gradients of a
+    # one-kernel scan compile as kernels as well; without the batching rule, which has no
+    # transpose (under vmap the tangent is batched elementwise arithmetic).
     A, B = primals
     dA, dB = tangents
-    return _mm_small(A, B), _matmul(dA, B) + _matmul(A, dB)
+    return _mm_small(A, B), _mm_elementwise(dA, B) + _mm_elementwise(A, dB)
 
 
 def small_matmul(A: Array, B: Array, *, max_size: int | None = _MM_MAX) -> Array:

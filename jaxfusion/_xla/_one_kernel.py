@@ -63,8 +63,9 @@ _SAFE_OPS = frozenset(
 try:
     import jax.extend as jex
     from jax._src.interpreters import partial_eval as pe  # dce_jaxpr: no public equivalent
-    from jax.interpreters import batching, mlir
+    from jax.interpreters import ad, batching, mlir
     from jaxlib.mlir import ir
+    from jaxlib.mlir.dialects import stablehlo as hlo
 
     _convert_constvars_jaxpr, _dce_jaxpr = pe.convert_constvars_jaxpr, pe.dce_jaxpr
 except Exception as e:  # noqa: BLE001 - any failure only costs the speed-up
@@ -110,62 +111,120 @@ def _operation(value):
     return owner.operation if hasattr(owner, "operation") else owner
 
 
-def _tag_lowering(ctx, *values):
-    """Attach ``_ONE_KERNEL_ATTRIBUTES`` to the ``func.call`` producing ``values`` if its callee
-    is compilable as one kernel.  An unexpected IR shape turns the fast path off (warned)."""
+def _tag_call(module, call) -> None:
+    """Give ``call`` the one-kernel attributes if its callee is compilable as one kernel, behind
+    an optimisation barrier on its operands: it keeps XLA from propagating constant arguments
+    into the callee, which would leave parameters without uses (the legacy emitter aborts on
+    those)."""
+    if not _compilable(module, _callee(module, call), set()):
+        return
+    attrs = {}
+    if "mhlo.frontend_attributes" in call.attributes:
+        old = ir.DictAttr(call.attributes["mhlo.frontend_attributes"])
+        attrs = {old[i].name: old[i].attr for i in range(len(old))}
+    if all(k in attrs for k in _ONE_KERNEL_ATTRIBUTES):
+        return  # already tagged (a derivative tags a call once per output group)
+    for k, v in _ONE_KERNEL_ATTRIBUTES.items():
+        attrs[k] = ir.StringAttr.get(v)
+    call.attributes["mhlo.frontend_attributes"] = ir.DictAttr.get(attrs)
+    operands = list(call.operands)
+    if operands:
+        with ir.InsertionPoint(call), call.location:
+            barrier = hlo.OptimizationBarrierOp(operands)
+        for i, v in enumerate(barrier.results):
+            call.operands[i] = v
+
+
+def _tag_lowering(ctx, *values, strict):
+    """Tag the ``func.call`` producing ``values`` (:func:`_tag_call`).  ``strict``: the values
+    of a :func:`one_kernel` call itself, which must come from one ``func.call`` (anything else
+    is an unexpected IR shape and turns the fast path off, warned); otherwise the values of a
+    derivative of one (a JVP, its linear part or its transpose), tagged where they come
+    from a call and left alone where not (a symbolic zero, say)."""
     if not _switch.fast_path_enabled():
         return list(values)
     try:
-        call = _operation(values[0])
-        if call.name != "func.call" or any(_operation(v) != call for v in values):
-            raise TypeError(f"the tagged values come from {call.name}, not from one func.call")
         module = ctx.module_context.module
-        if _compilable(module, _callee(module, call), set()):
-            attrs = {}
-            if "mhlo.frontend_attributes" in call.attributes:
-                old = ir.DictAttr(call.attributes["mhlo.frontend_attributes"])
-                attrs = {old[i].name: old[i].attr for i in range(len(old))}
-            for k, v in _ONE_KERNEL_ATTRIBUTES.items():
-                attrs[k] = ir.StringAttr.get(v)
-            call.attributes["mhlo.frontend_attributes"] = ir.DictAttr.get(attrs)
+        if strict:
+            call = _operation(values[0])
+            if call.name != "func.call" or any(_operation(v) != call for v in values):
+                raise TypeError(f"the tagged values come from {call.name}, not from one func.call")
+            _tag_call(module, call)
+        else:
+            for v in values:
+                op = _operation(v)
+                if op.name == "func.call":
+                    _tag_call(module, op)
     except Exception as e:  # noqa: BLE001 - an unexpected IR shape only costs the speed-up
         _switch.mark_unavailable(f"unexpected lowered program: {type(e).__name__}: {e}")
         _switch.warn_if_off()
     return list(values)
 
 
+def _bind_nonzero(p, values, **params):
+    """``p.bind`` on the values that are not symbolic zeros (``ad.Zero``), the zeros kept."""
+    live = [v for v in values if type(v) is not ad.Zero]
+    out = iter(p.bind(*live, **params) if live else [])
+    return [v if type(v) is ad.Zero else next(out) for v in values]
+
+
 def _register():
-    p = jex.core.Primitive("jaxfusion_one_kernel")
-    p.multiple_results = True
-    p.def_impl(lambda *xs: list(xs))
-    p.def_abstract_eval(lambda *avals: list(avals))
-    batching.primitive_batchers[p] = lambda args, dims: (list(args), list(dims))
+    """The two identity primitives around a kernel's call, ``enter(inputs)`` and
+    ``leave(outputs)``; ``leave``'s lowering tags the call producing its operands.  Their
+    derivative rules carry the tags over to the calls JAX derives from the kernel's: the JVP
+    tags the JVP's call, and since transposition swaps them (``enter``'s transpose is a
+    ``leave`` of the cotangents the transposed call produces), reverse mode tags the linear
+    part's transposed call too.  So JVPs and gradients of a kernel run as kernels."""
+    enter = jex.core.Primitive("jaxfusion_kernel_enter")
+    leave = jex.core.Primitive("jaxfusion_kernel_leave")
+    for p in (enter, leave):
+        p.multiple_results = True
+        p.def_impl(lambda *xs, **_: list(xs))
+        p.def_abstract_eval(lambda *avals, **_: list(avals))
+        batching.primitive_batchers[p] = lambda args, dims, **_: (list(args), list(dims))
+    mlir.register_lowering(enter, lambda ctx, *xs: list(xs))
     try:
         # The rule inspects the caller's module, so its lowering must not be cached apart.
-        mlir.register_lowering(p, _tag_lowering, cacheable=False)
+        mlir.register_lowering(leave, _tag_lowering, cacheable=False)
     except TypeError:  # jax < 0.6: no lowering cache, no keyword
-        mlir.register_lowering(p, _tag_lowering)
-    return p
+        mlir.register_lowering(leave, _tag_lowering)
+
+    def enter_jvp(primals, tangents):
+        return enter.bind(*primals), _bind_nonzero(enter, tangents)
+
+    def leave_jvp(primals, tangents, *, strict):
+        return leave.bind(*primals, strict=strict), _bind_nonzero(leave, tangents, strict=False)
+
+    def enter_transpose(cts, *args):
+        return _bind_nonzero(leave, cts, strict=False)
+
+    def leave_transpose(cts, *args, strict):
+        cts = [ad.instantiate_zeros(c) for c in cts]
+        return enter.bind(*cts)
+
+    ad.primitive_jvps[enter], ad.primitive_jvps[leave] = enter_jvp, leave_jvp
+    ad.primitive_transposes[enter] = enter_transpose
+    ad.primitive_transposes[leave] = leave_transpose
+    return enter, leave
 
 
-_tag_p = None
+_enter_p = _leave_p = None
 if _switch.possible():
     try:
-        _tag_p = _register()
+        _enter_p, _leave_p = _register()
     except Exception as e:  # noqa: BLE001
         _switch.mark_unavailable(f"cannot register the lowering: {type(e).__name__}: {e}")
 
 
 def _kernel_call(flat_fn, inputs):
-    """``flat_fn(*inputs)`` (flat lists in and out) as a tagged call on CPU; batched and
-    differentiated it is the plain ``jax.jit(flat_fn)`` (:func:`batch_specialised`)."""
+    """``flat_fn(*inputs)`` (flat lists in and out) as a tagged call on CPU, its JVP and
+    gradient as tagged calls too (:func:`_register`); batched it is the plain
+    ``jax.jit(flat_fn)``."""
     plain = jax.jit(flat_fn)
 
     def cpu(*xs):
-        # The barrier keeps XLA from propagating constant arguments into the callee, which
-        # would leave parameters without uses: the legacy emitter aborts on those.
-        out = plain(*jax.lax.optimization_barrier(xs))
-        return _tag_p.bind(*out) if out else out
+        out = plain(*_enter_p.bind(*xs))
+        return _leave_p.bind(*out, strict=True) if out else out
 
     def unbatched(*xs):
         return jax.lax.platform_dependent(*xs, cpu=cpu, default=plain)
@@ -173,7 +232,7 @@ def _kernel_call(flat_fn, inputs):
     # Batched, the operations are as wide as the batch and their dispatch no longer
     # dominates, and the legacy emitter vectorises them worse than the fusion emitters: no
     # kernel under vmap, the ordinary batched program.
-    return batch_specialised(unbatched, plain)(*inputs)
+    return batch_specialised(unbatched, plain, derivatives=unbatched)(*inputs)
 
 
 def _dead_code_eliminated(closed):

@@ -110,6 +110,10 @@ def _forward(model, ys, us, q_scale, Rs, keep_F: bool = False):
 
     # One kernel on CPU (_xla.one_kernel): the step's ~60 small operations would otherwise
     # each be dispatched separately by XLA:CPU's runtime, which costs more than they compute.
+    # The step is rematerialised in reverse mode: the gradient's forward pass stores only the
+    # carry per sample (not every intermediate of the step), and its backward pass recomputes
+    # the step -- far less memory traffic, and a memory bound of (N, nx, nx) for long records.
+    step = jax.checkpoint(step, prevent_cse=False)
     scan = one_kernel(lambda init, xs: jax.lax.scan(step, init, xs, length=N))
     final, outs = scan(_init(model), (ys, us, q_scale, Rs))
     fr = FilterResult(*outs[:4], final.log_likelihood)
