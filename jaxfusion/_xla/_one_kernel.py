@@ -73,8 +73,7 @@ except Exception as e:  # noqa: BLE001 - any failure only costs the speed-up
 
 
 def _too_large_reduction(value) -> bool:
-    t = ir.RankedTensorType(value.type)
-    return t.rank > 2 or math.prod(t.shape) >= LARGE_REDUCTION
+    return math.prod(ir.RankedTensorType(value.type).shape) >= LARGE_REDUCTION
 
 
 def _callee(module, call):
@@ -202,6 +201,17 @@ def _register():
         cts = [ad.instantiate_zeros(c) for c in cts]
         return enter.bind(*cts)
 
+    def leave_dce(used_outputs, eqn):
+        # A gradient uses the residuals of a kernel's forward pass, not its outputs; the tag
+        # must survive on one of them (the smallest, so the call keeps computing only it).
+        keep = list(used_outputs)
+        if not any(keep):
+            sizes = [math.prod(v.aval.shape) for v in eqn.invars]
+            keep[sizes.index(min(sizes))] = True
+        pick = lambda vs: [v for v, k in zip(vs, keep, strict=True) if k]  # noqa: E731
+        return keep, eqn.replace(invars=pick(eqn.invars), outvars=pick(eqn.outvars))
+
+    pe.dce_rules[leave] = leave_dce
     ad.primitive_jvps[enter], ad.primitive_jvps[leave] = enter_jvp, leave_jvp
     ad.primitive_transposes[enter] = enter_transpose
     ad.primitive_transposes[leave] = leave_transpose
