@@ -79,6 +79,8 @@ def _mm_unrolled_vmap(axis_size, in_batched, A, B):
     # slices of (batch, m, k) arrays that XLA:CPU neither vectorises nor fuses well; a batched
     # matrix product is faster there.
     a_b, b_b = in_batched
+    if not (a_b or b_b):  # traced under vmap, but neither factor batched (a JVP's primal)
+        return _mm_elementwise(A, B), False
     if not a_b and b_b and B.ndim == 2:
         # One matrix times a batch of vectors (a transition applied to every particle): columns
         # of the batch times rows of A, elementwise -- it fuses with its neighbours, and a dot
