@@ -46,31 +46,31 @@ def mass_matrix(qa):
     return jnp.array([[m11, m12], [m12, m22]])
 
 
-def arm_acceleration(x):
+def arm_acceleration(x, k=K):
     qa, qm, qda, qdm = x[0:2], x[2:4], x[4:6], x[6:8]
     hc = M2 * L1 * LC2 * jnp.sin(qa[1])
     cor = jnp.stack([-hc * (2 * qda[0] * qda[1] + qda[1] ** 2), hc * qda[0] ** 2])
     g2 = M2 * LC2 * GRAV * jnp.cos(qa[0] + qa[1])
     grav = jnp.stack([(M1 * LC1 + M2 * L1) * GRAV * jnp.cos(qa[0]) + g2, g2])
     delta = qa - qm
-    spring = _vec(K, x) * delta + _vec(K3, x) * delta**3
+    spring = _vec(k, x) * delta + _vec(K3, x) * delta**3
     damp = _vec(D, x) * (qda - qdm)
     return jnp.linalg.solve(mass_matrix(qa), -(cor + grav + spring + damp))
 
 
-def state_derivative(x, u):
+def state_derivative(x, u, k=K):
     qa, qm, qda, qdm = x[0:2], x[2:4], x[4:6], x[6:8]
     delta = qa - qm
-    spring = _vec(K, x) * delta + _vec(K3, x) * delta**3
+    spring = _vec(k, x) * delta + _vec(K3, x) * delta**3
     damp = _vec(D, x) * (qda - qdm)
     fric = _vec(FV, x) * qdm + _vec(FC, x) * jnp.tanh(qdm / _vec(FC_EPS, x))
     qddm = (u + spring + damp - fric) / _vec(MOTOR_INERTIA, x)
-    return jnp.concatenate([qda, qdm, arm_acceleration(x), qddm])
+    return jnp.concatenate([qda, qdm, arm_acceleration(x, k), qddm])
 
 
-def f(x, u):
-    """Euler forward ``x + TS xdot(x, u)``."""
-    return x + TS * state_derivative(x, u)
+def f(x, u, k=K):
+    """Euler forward ``x + TS xdot(x, u)`` (``k``: the gearbox stiffnesses)."""
+    return x + TS * state_derivative(x, u, k)
 
 
 def _rot(a):
@@ -90,9 +90,9 @@ def accelerometer(qa, qda, qdda):
     return _rot(th + ACC_ANGLE).T @ (elbow_acc + link_acc + g_b) + _vec(ACC_BIAS, qa)
 
 
-def h(x, u):
+def h(x, u, k=K):
     """``(q_m^a, y_acc(q_a, qd_a, qdd_a))`` with ``qdd_a`` from the arm equation."""
-    return jnp.concatenate([x[2:4], accelerometer(x[0:2], x[4:6], arm_acceleration(x))])
+    return jnp.concatenate([x[2:4], accelerometer(x[0:2], x[4:6], arm_acceleration(x, k))])
 
 
 def G(x):

@@ -72,8 +72,13 @@ except Exception as e:  # noqa: BLE001 - any failure only costs the speed-up
     _switch.mark_unavailable(f"cannot import JAX's internals: {type(e).__name__}: {e}")
 
 
-def _too_large_reduction(value) -> bool:
-    return math.prod(ir.RankedTensorType(value.type).shape) >= LARGE_REDUCTION
+def _small_reduction(op) -> bool:
+    """A reduction the legacy emitter compiles: of rank <= 2 and under :data:`LARGE_REDUCTION`
+    entries.  (Rank-3 ones compile in the EKF's gradient, but in others -- the EKS's -- the
+    emitter aborts the process: ``ir_emitter.cc`` "All or none of the slices should have an
+    explicit index".)"""
+    t = ir.RankedTensorType(op.operands[0].type)
+    return t.rank <= 2 and math.prod(t.shape) < LARGE_REDUCTION
 
 
 def _callee(module, call):
@@ -90,9 +95,8 @@ def _compilable(module, op, seen) -> bool:
                 name = inner.operation.name
                 if name not in _SAFE_OPS:
                     return False
-                if name == "stablehlo.reduce":
-                    if any(_too_large_reduction(v) for v in inner.operands):
-                        return False
+                if name == "stablehlo.reduce" and not _small_reduction(inner.operation):
+                    return False
                 if name == "func.call":
                     callee = _callee(module, inner)
                     key = ir.StringAttr(callee.attributes["sym_name"]).value
