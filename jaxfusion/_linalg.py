@@ -65,8 +65,10 @@ def _mm_elementwise(A, B):
     if B.ndim == 1:
         return (A * B[None, :]).sum(axis=1)
     (m, k), n = A.shape, B.shape[1]
-    a = jnp.broadcast_to(A[:, None, :], (m, n, k))
-    b = jnp.broadcast_to(B.T[None, :, :], (m, n, k))
+    # New axes by reshape, not indexing: a reshape transposes to a reshape, an inserted axis
+    # to a sum over a dimension of size 1.
+    a = jnp.broadcast_to(A.reshape(m, 1, k), (m, n, k))
+    b = jnp.broadcast_to(B.T.reshape(1, n, k), (m, n, k))
     return (a * b).reshape(m * n, k).sum(axis=1).reshape(m, n)
 
 

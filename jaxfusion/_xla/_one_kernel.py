@@ -73,12 +73,15 @@ except Exception as e:  # noqa: BLE001 - any failure only costs the speed-up
 
 
 def _small_reduction(op) -> bool:
-    """A reduction the legacy emitter compiles: of rank <= 2 and under :data:`LARGE_REDUCTION`
-    entries.  (Rank-3 ones compile in the EKF's gradient, but in others -- the EKS's -- the
-    emitter aborts the process: ``ir_emitter.cc`` "All or none of the slices should have an
-    explicit index".)"""
+    """A reduction the legacy emitter compiles: under :data:`LARGE_REDUCTION` entries, and of
+    rank <= 2 or over one dimension of size > 1.  (The emitter aborts the process on a rank-3
+    reduction over a dimension of size 1 -- ``ir_emitter.cc``: "All or none of the slices
+    should have an explicit index" -- and multi-dimension ones are not needed.)"""
     t = ir.RankedTensorType(op.operands[0].type)
-    return t.rank <= 2 and math.prod(t.shape) < LARGE_REDUCTION
+    if math.prod(t.shape) >= LARGE_REDUCTION:
+        return False
+    dims = list(ir.DenseI64ArrayAttr(op.attributes["dimensions"]))
+    return t.rank <= 2 or (len(dims) == 1 and t.shape[dims[0]] > 1)
 
 
 def _callee(module, call):
@@ -88,7 +91,7 @@ def _callee(module, call):
 
 def _compilable(module, op, seen) -> bool:
     """Whether every operation nested in ``op`` (through regions and called functions) is one
-    the legacy emitter compiles (``_SAFE_OPS``; reductions of rank <= 2 only)."""
+    the legacy emitter compiles (``_SAFE_OPS``; small reductions, :func:`_small_reduction`)."""
     for region in op.regions:
         for block in region.blocks:
             for inner in block.operations:
