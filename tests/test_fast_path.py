@@ -17,6 +17,7 @@ import subprocess
 import sys
 import tempfile
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -69,12 +70,20 @@ def _programs():
     obs = jf.filters.linear_observer_from_model(m4, 4, Ts=5e-4)
     key = jax.random.key(0)
     z = lambda m, nu: (jnp.zeros((N, m.ny)), jnp.zeros((N, nu)))  # noqa: E731
+    ys1, us1 = 1e-3 * jnp.ones((N, m1.ny)), jnp.ones((N, 2))
+
+    def loglik(m):
+        return lambda Q: jf.ekf(eqx.tree_at(lambda m: m.Q, m, Q), ys1, us1).log_likelihood
+
     return {
         "model 1 EKF": (jax.jit(lambda y, u: jf.ekf(m1, y, u).filtered_means), *z(m1, 2)),
         "model 1 EKS": (jax.jit(lambda y, u: jf.eks(m1, y, u).smoothed_covs), *z(m1, 2)),
         "model 2 EKF": (jax.jit(lambda y, u: jf.ekf(m2, y, u).filtered_means), *z(m2, 2)),
         "model 3 EKF": (jax.jit(lambda y, u: jf.ekf(m3, y, u).filtered_means), *z(m3, 4)),
         "linear observer": (jax.jit(lambda y, u: jf.filters.linear_observer(obs, y, u)), *z(m4, 4)),
+        # Derivatives run as kernels too: the gradient's forward and backward passes, the JVP.
+        "model 1 EKF gradient": (jax.jit(jax.grad(loglik(m1))), m1.Q),
+        "model 1 EKF JVP": (jax.jit(lambda Q: jax.jvp(loglik(m1), (Q,), (Q,))), m1.Q),
         "particle filter": (
             jax.jit(lambda y, u: jf.particle_filter(m2, y, u, key, 64, proposal="bootstrap").means),
             *z(m2, 2),

@@ -46,7 +46,10 @@ class Pendulum(eqx.Module):
 
     def f(self, x, u):
         return jnp.stack(
-            [x[0] + self.dt * x[1], x[1] + self.dt * (-self.g * jnp.sin(x[0]) - self.c * x[1] + u[0])]
+            [
+                x[0] + self.dt * x[1],
+                x[1] + self.dt * (-self.g * jnp.sin(x[0]) - self.c * x[1] + u[0]),
+            ]
         )
 
     def h(self, x, u):
@@ -220,12 +223,14 @@ def test_hessian_of_two_parameters_equals_differenced_gradients(problem, fast_pa
 # ---------------------------------------------------------------------------------------
 # The smoother and the tuning losses
 # ---------------------------------------------------------------------------------------
-def test_smoother_and_loss_gradients_equal_finite_differences(problem, fast_path_off):
-    build, params, ys, us, _, tol = problem
+def test_smoother_and_loss_gradients_equal_finite_differences(fast_path_off):
+    # The plain model only: model 1 runs the same kernels (its EKF gradient is checked above).
+    build, params, ys, us, _, tol = pendulum_problem()
 
     def smoothed(p):  # a scalar of the whole smoothed trajectory and its covariances
         sr = jf.eks(build(p), ys, us)
-        return jnp.sum(sr.smoothed_means[:, 0] ** 2) + jnp.sum(jnp.diagonal(sr.smoothed_covs, 0, 1, 2))
+        trace = jnp.sum(jnp.diagonal(sr.smoothed_covs, 0, 1, 2))
+        return jnp.sum(sr.smoothed_means[:, 0] ** 2) + trace
 
     def output_error(p):  # the output-error loss of the tuning, against the filtered truth
         m = build(p)
@@ -261,8 +266,9 @@ def test_gradient_under_vmap_equals_a_loop():
         np.testing.assert_allclose(batched[i], single(Qs[i]), rtol=1e-9)
 
 
-def test_float32_gradient_is_finite_and_close_to_float64(problem):
-    build, params, ys, us, name, _ = problem
+def test_float32_gradient_is_finite_and_close_to_float64():
+    # Model 1: the stiff one, where float32 is hardest.
+    build, params, ys, us, name, _ = model1_problem()
     fn = _loglik(build, ys, us)
     g64 = jax.jit(jax.grad(fn))(params)
     p32 = {k: v.astype(jnp.float32) for k, v in params.items()}
