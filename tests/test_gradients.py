@@ -216,6 +216,10 @@ def test_hessian_of_two_parameters_equals_differenced_gradients(problem, fast_pa
         fd = (grad(theta + e) - grad(theta - e)) / (2 * e[i])
         np.testing.assert_allclose(H[:, i], fd, rtol=1e-5, atol=1e-5 * float(jnp.abs(H).max()))
     np.testing.assert_allclose(H, H.T, rtol=1e-8)
+    if tol == AD_REL_STIFF:
+        # Model 1's ordinary forward-over-reverse program takes ~40 s to compile; its gradient
+        # (above) and the plain model's Hessian are compared with the fast path off.
+        return
     fast_path_off()
     assert _rel(H, jax.jit(jax.hessian(fn))(theta)) <= tol
 

@@ -13,8 +13,17 @@ The legacy emitter cannot compile custom calls (LAPACK), matrix products, scatte
 reductions of :data:`LARGE_REDUCTION` or more entries; the lowered program is checked and such
 a call is left an ordinary one.
 
+Derivatives.  The call sits between two identity primitives, ``enter`` (its inputs) and
+``leave`` (its outputs, whose lowering tags the call producing them).  JAX differentiates the
+call itself as any ``jax.jit`` (its JVP, the known and linear halves of that JVP, the
+transpose of the linear half: each a call); the two primitives' JVP, transposition and
+dead-code rules carry the tag to every one of those calls, so ``jax.jvp`` and ``jax.grad`` of a
+kernel run as kernels too (when they qualify, checked like the primal).  ``vmap`` drops the
+tags: batched, the ordinary program is the faster one.
+
 Private APIs used, all imported here and nowhere else: ``jax._src.interpreters.partial_eval``
-(dead-code elimination of a jaxpr: a call parameter without uses aborts the legacy emitter),
+(dead-code elimination of a jaxpr: a call parameter without uses aborts the legacy emitter;
+and its table of dead-code rules), ``jax.interpreters.ad`` (JVP and transpose rules),
 ``jaxlib.mlir.ir`` (to inspect the callee and set the attributes) and the lowering registry
 ``jax.interpreters.mlir``.  If any is missing or changed, :func:`one_kernel` is ``jax.jit``
 and :mod:`._switch` warns once.
@@ -266,9 +275,10 @@ def one_kernel(fn):
     docstring), provided every operation in it is one the legacy emitter compiles (checked on
     the lowered program; if not, it is an ordinary call).  On other platforms, and where the
     fast path is off (:func:`~jaxfusion._xla.fast_path_enabled`), it is ``jax.jit(fn)``.
-    Under ``vmap`` it is the ordinary batched program, and derivatives are those of
-    ``jax.jit(fn)``, compiled the ordinary way.  Values ``fn`` closes over (traced ones
-    included) become explicit arguments of the call.
+    Derivatives are those of ``jax.jit(fn)`` (the same values); their JVP and gradient
+    programs are kernels as well (module docstring).  Under ``vmap`` it is the ordinary
+    batched program, and so are its batched derivatives.  Values ``fn`` closes over (traced
+    ones included) become explicit arguments of the call.
     """
     plain = jax.jit(fn)
 

@@ -6,6 +6,11 @@ TCP error of the EKF on a record with known truth, over an unconstrained paramet
 one ``lax.scan`` (jit-compiled once, ``vmap``-able over starting values); early stopping
 keeps the best iterate and freezes the parameters once ``patience`` steps pass without an
 improvement of at least ``min_delta`` (relative).
+
+The gradients are reverse-mode autodiff through :func:`~jaxfusion.filters.ekf`, whose forward
+and backward passes each run as one compiled kernel on a CPU (a few times the cost of the
+filter itself; ``benchmarks/results/gradients.md``); under ``vmap`` over starting values they
+are XLA's ordinary batched programs.
 """
 
 from __future__ import annotations
