@@ -6,6 +6,7 @@ Public face (DESIGN.md §7)::
     model = jf.NonlinearGaussianSSM(f, h, Q, R, m0, P0, G=None)
     fr = jf.ekf(model, ys, us)
     sr = jf.eks(model, ys, us)
+    out = jf.monte_carlo(fn, batch)  # fn over the batch's leading axis, on every device
 
 The package never changes global JAX settings on import; enable float64 yourself with
 ``jax.config.update("jax_enable_x64", True)`` when you want it (the CLI does).
@@ -17,6 +18,7 @@ from . import models as models
 from . import robot as robot
 from . import sim as sim
 from . import tuning as tuning
+from ._monte_carlo import monte_carlo as monte_carlo
 from .filters import ekf as ekf
 from .filters import eks as eks
 from .filters import particle_filter as particle_filter
