@@ -24,7 +24,7 @@ test: $(STAMP)
 # The bottom of the declared jax range, and the fast path switched off: a smoke subset each
 # (CI runs this after `make test`).  The lowest jax gets a plain `pip install .` of its own.
 SMOKE := tests/test_fast_path.py tests/test_ekf.py tests/test_eks.py tests/test_online.py \
-         tests/test_compilation.py tests/test_robot.py
+         tests/test_compilation.py tests/test_robot.py tests/test_monte_carlo.py
 LOW_VENV := .venv-lowest
 $(LOW_VENV)/.installed: pyproject.toml constraints/lowest.txt
 	test -x $(LOW_VENV)/bin/python || $(PYTHON) -m venv $(LOW_VENV)

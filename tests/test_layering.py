@@ -10,7 +10,8 @@ PACKAGE = pathlib.Path(__file__).parent.parent / "jaxfusion"
 
 # What each part of the package may import from jaxfusion (besides itself and the shared
 # leaf modules below).  robot <- sim, robot <- models <- filters <- tuning <- studies <- cli.
-LEAVES = {"_types", "_checks", "_columns", "_linalg", "_vectorised", "_batching", "ssm"}
+LEAVES = {"_types", "_checks", "_columns", "_linalg", "_vectorised", "_batching", "_monte_carlo",
+          "ssm"}  # fmt: skip
 ALLOWED = {
     "robot": set(),
     "sim": {"robot"},

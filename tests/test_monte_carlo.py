@@ -23,7 +23,8 @@ import pytest
 
 import jaxfusion as jf
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# the subprocesses import the jaxfusion this process imports (a source tree or an install)
+PACKAGE_PARENT = os.path.dirname(os.path.dirname(os.path.abspath(jf.__file__)))
 TIMEOUT_S = 240
 
 # The run every subprocess check maps: a random-walk record drawn from the key, filtered by
@@ -120,7 +121,7 @@ def _env(devices: int) -> dict:
     env["XLA_FLAGS"] = (
         env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}"
     ).strip()
-    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONPATH"] = PACKAGE_PARENT + os.pathsep + env.get("PYTHONPATH", "")
     env.pop("JAX_PLATFORMS", None)
     return env
 

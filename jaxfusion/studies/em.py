@@ -2,11 +2,12 @@
 
 On a SIM1 record and the EKF/EKS on model 1, each method starts from ``B >= 32`` values
 ``Q_0 = diag(q_default^2 * 10^{u})``, ``u ~ U(-1, 1)`` per component (two decades), all starts
-run in parallel with ``jax.vmap``.  Reported per method: the spread of the final ``Q``'s
-(standard deviation of ``log10`` of each diagonal entry across starts), the log-likelihood
-curves, the final log-likelihood, and the TCP RMSE of the EKF with the final ``Q`` on an
-independent record.  The seed's finding to compare with: EM and Alt. 2 each converge to one
-solution from all starts, and EM gives the lowest estimation error.
+run in parallel and spread over the devices (:func:`~jaxfusion.monte_carlo`).  Reported per
+method: the spread of the final ``Q``'s (standard deviation of ``log10`` of each diagonal
+entry across starts), the log-likelihood curves, the final log-likelihood, and the TCP RMSE
+of the EKF with the final ``Q`` on an independent record.  The seed's finding to compare
+with: EM and Alt. 2 each converge to one solution from all starts, and EM gives the lowest
+estimation error.
 """
 
 from __future__ import annotations
@@ -21,10 +22,12 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
+from .._monte_carlo import monte_carlo
 from ..filters import ekf
 from ..models import model_data, nonlinear, tcp_from_states
 from ..sim import still_record
 from ..tuning import em_batch, estimate_R, from_matrix, make_loss, run_optimiser, with_Q
+from ..tuning.optimise import Loss
 from ._common import simulated_record, write_json, write_text
 from ._figures import em_figures
 from ._tables import em_table
@@ -84,21 +87,41 @@ def starting_values(Q_default, num: int, key) -> jnp.ndarray:
     return jax.vmap(jnp.diag)(d[None, :] * 10.0**u)
 
 
-def _alt1_batch(model, Q0s, ys, us, steps: int, lr: float):
-    """Adam on the negative log-likelihood per sample from each start (``vmap``)."""
-    loss = make_loss(model, ys, us, objective="nll")
+class _Alt1FromStart(eqx.Module):
+    """Adam on the negative log-likelihood per sample from one start ``Q0``: the best ``Q``
+    and the loss history."""
 
-    def one(Q0):
+    loss: Loss
+    optimizer: optax.GradientTransformation = eqx.field(static=True)
+    steps: int = eqx.field(static=True)
+
+    def __call__(self, Q0):
         best, _, hist, _, _ = run_optimiser(
-            loss, from_matrix(Q0), optax.adam(lr), steps, steps, 0.0
+            self.loss, from_matrix(Q0), self.optimizer, self.steps, self.steps, 0.0
         )
         return best.matrix(), hist
 
-    return eqx.filter_jit(jax.vmap(one))(Q0s)
+
+def _alt1_batch(model, Q0s, ys, us, steps: int, lr: float, devices=None):
+    """Alt. 1 from each start, the starts spread over ``devices``."""
+    run = _Alt1FromStart(make_loss(model, ys, us, objective="nll"), optax.adam(lr), int(steps))
+    return monte_carlo(run, Q0s, devices=devices)
+
+
+def _tcp_rmse_mm(model, robot, ys, us, tcp, mask, Q):
+    """TCP RMSE [mm] of the EKF with ``Q`` over the samples where ``mask`` is true."""
+    p = tcp_from_states(robot, ekf(with_Q(model, Q), ys, us).filtered_means)
+    e2 = jnp.sum((p - tcp) ** 2, axis=1)
+    w = mask.astype(e2.dtype)
+    return 1000 * jnp.sqrt(jnp.sum(w * e2) / jnp.sum(w))
 
 
 def em_study(
-    size: str = "small", out: str | None = None, seed: int = 0, progress: bool = True
+    size: str = "small",
+    out: str | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    devices=None,
 ) -> EMStudyResult:
     """Run EM, Alt. 1 and Alt. 2 from many starts on SIM1.
 
@@ -108,6 +131,7 @@ def em_study(
             ``em_final_q.png``; ``None`` writes nothing.
         seed: seed of the records and the starting values.
         progress: show a tqdm progress bar.
+        devices: where the starts run (:func:`~jaxfusion.monte_carlo`; default all devices).
 
     Returns:
         :class:`EMStudyResult`.
@@ -122,24 +146,18 @@ def em_study(
     yt, ut = model_data("nonlinear", sc.nominal, sc.Ts, test)
     Q0s = starting_values(model.Q, cfg["starts"], jax.random.PRNGKey(seed + 14))
     bar = tqdm(total=3, desc=f"EM study ({cfg['starts']} starts)", disable=not progress)
-    kw = dict(max_iter=cfg["iters"], gamma=1e-2, diagonal=True)
+    kw = dict(max_iter=cfg["iters"], gamma=1e-2, diagonal=True, devices=devices)
     r_em = em_batch(model, Q0s, ys, us, method="em", **kw)
     bar.update()
     r_a2 = em_batch(model, Q0s, ys, us, method="alt2", **kw)
     bar.update()
-    Q_a1, hist_a1 = _alt1_batch(model, Q0s, ys, us, cfg["steps"], 0.3)
+    Q_a1, hist_a1 = _alt1_batch(model, Q0s, ys, us, cfg["steps"], 0.3, devices)
     bar.update()
     bar.close()
 
-    @eqx.filter_jit
-    def rmse_all(Qs):
-        def one(Q):
-            p = tcp_from_states(sc.nominal, ekf(with_Q(model, Q), yt, ut).filtered_means)
-            e2 = jnp.sum((p - test.tcp) ** 2, axis=1)
-            w = test.eval_mask.astype(e2.dtype)
-            return 1000 * jnp.sqrt(jnp.sum(w * e2) / jnp.sum(w))
-
-        return jax.vmap(one)(Qs)
+    rmse = jax.tree_util.Partial(
+        _tcp_rmse_mm, model, sc.nominal, yt, ut, test.tcp, jnp.asarray(test.eval_mask)
+    )
 
     runs = {
         "EM": (r_em.Q, r_em.log_likelihoods, np.asarray(r_em.num_iters)),
@@ -151,7 +169,7 @@ def em_study(
         name: MethodResult(
             log_likelihoods=np.asarray(curves, dtype=float),
             Q_diag=np.asarray(jax.vmap(jnp.diag)(Qs)),
-            rmse_mm=np.asarray(rmse_all(Qs)),
+            rmse_mm=np.asarray(monte_carlo(rmse, Qs, devices=devices)),
             iterations=iters,
         )
         for name, (Qs, curves, iters) in runs.items()

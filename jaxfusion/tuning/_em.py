@@ -21,7 +21,8 @@ forward EKF) or ``max_iter``.  **Alt. 2** drops the covariance term of ``M_i`` a
 the residuals of the smoothed states, ``M_i = r_i r_i^T``.
 
 Both loops are a ``lax.while_loop`` (the whole EM is one jitted function), so ``jax.vmap``
-over starting values runs many EMs in parallel; each lane stops by its own rule.
+over starting values runs many EMs in parallel, each lane stopping by its own rule;
+:func:`em_batch` spreads them over the devices with :func:`~jaxfusion.monte_carlo`.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from .._checks import check_positive, check_spd
+from .._monte_carlo import monte_carlo
 from .._types import Array, Float
 from ..filters import _batched as bl
 from ..filters import ekf, eks
@@ -136,14 +138,23 @@ def _traced(model, m, gamma):
     return jnp.asarray(int(m), jnp.int32), jnp.asarray(float(gamma), model.Q.dtype)
 
 
-def _run_batch(model, Q0s, ys, us, max_iter, m, gamma, covariance_term, diagonal):
-    def one(Q0):
-        return _run(with_Q(model, Q0), ys, us, max_iter, m, gamma, covariance_term, diagonal)
+class _FromStart(eqx.Module):
+    """One EM run as a function of its starting value, for :func:`~jaxfusion.monte_carlo`:
+    the model, record and stopping rule are arrays (arguments of the compiled loop, so new
+    values reuse it), the loop's sizes and flags static."""
 
-    return jax.vmap(one)(Q0s)
+    model: NonlinearGaussianSSM
+    ys: Array
+    us: Array | None
+    m: Array
+    gamma: Array
+    max_iter: int = eqx.field(static=True)
+    covariance_term: bool = eqx.field(static=True)
+    diagonal: bool = eqx.field(static=True)
 
-
-_run_batch_jit = eqx.filter_jit(_run_batch)
+    def __call__(self, Q0):
+        return _run(with_Q(self.model, Q0), self.ys, self.us, self.max_iter, self.m,
+                    self.gamma, self.covariance_term, self.diagonal)  # fmt: skip
 
 
 def em(
@@ -193,8 +204,11 @@ def alt2(
 
 
 def em_batch(model, Q0s: Float[Array, "B nv nv"], ys, us=None, **kw) -> EMResult:
-    """EM from each of ``B`` starting values in parallel (``jax.vmap``)."""
+    """EM (``method="em"``, default) or Alt. 2 (``method="alt2"``) from each of ``B`` starting
+    values, the runs spread over ``devices`` (default all) by :func:`~jaxfusion.monte_carlo`;
+    the other keywords as :func:`em`.  Each field of the result gets a leading axis ``B``."""
     method = kw.pop("method", "em")
+    devices = kw.pop("devices", None)
     cov = method == "em"
     _check(model, ys, kw.get("max_iter", 50), kw.get("m", 1), kw.get("gamma", 1e-3))
     for i, Q0 in enumerate(jnp.asarray(Q0s)):
@@ -202,4 +216,6 @@ def em_batch(model, Q0s: Float[Array, "B nv nv"], ys, us=None, **kw) -> EMResult
     m, gamma = _traced(model, kw.get("m", 1), kw.get("gamma", 1e-3))
     diag = bool(kw.get("diagonal", False))
     Q0s = jnp.asarray(Q0s, dtype=model.Q.dtype)
-    return _run_batch_jit(model, Q0s, ys, us, int(kw.get("max_iter", 50)), m, gamma, cov, diag)
+    us = None if us is None else jnp.asarray(us)
+    run = _FromStart(model, jnp.asarray(ys), us, m, gamma, int(kw.get("max_iter", 50)), cov, diag)
+    return monte_carlo(run, Q0s, devices=devices)
