@@ -3,6 +3,7 @@
     jaxfusion simulate --scenario SIM2 [--size tiny|small|full] --out DIR
     jaxfusion study observers --scenario SIM1 [--size tiny|small|full] [--no-timing] --out DIR
     jaxfusion study covariance | em | calibration [--size tiny|small|full] --out DIR
+    jaxfusion study em --devices 2      # the starts over 2 devices (CPU: 2 host devices)
     jaxfusion estimate --data FILE --observer OBS1 --out DIR
     jaxfusion calibrate --data FILE
     jaxfusion demo [--size tiny|small|full] [--no-timing] --out DIR
@@ -14,6 +15,7 @@ Errors in the input (a bad scenario name, a malformed data file, ...) print one 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -22,6 +24,32 @@ def _x64():
     import jax
 
     jax.config.update("jax_enable_x64", True)
+
+
+def _positive_int(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return n
+
+
+def _host_devices(n: int | None, argv) -> None:
+    """Run again with ``n`` CPU devices when ``--devices n`` asks for more than JAX has on a
+    CPU.  XLA's CPU backend makes ``--xla_force_host_platform_device_count`` devices, reading
+    the flag when JAX starts, and importing jaxfusion has started it; so a command-line run
+    replaces itself by a fresh process with the flag set.  A call of :func:`main` from Python
+    (``argv`` given) is left alone: :func:`jaxfusion.monte_carlo` then reports the count."""
+    if n is None or argv is not None:
+        return
+    import jax
+
+    flag = "--xla_force_host_platform_device_count"
+    flags = os.environ.get("XLA_FLAGS", "")
+    if jax.device_count() >= n or jax.default_backend() != "cpu" or flag in flags:
+        return
+    env = dict(os.environ, XLA_FLAGS=f"{flags} {flag}={n}".strip())
+    sys.stdout.flush()
+    os.execve(sys.executable, [sys.executable, "-m", "jaxfusion", *sys.argv[1:]], env)
 
 
 def cmd_simulate(args) -> int:
@@ -106,6 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--seed", type=int, default=0)
     st.add_argument("--no-timing", dest="timing", action="store_false",
                     help="observers study: do not time the online steps")  # fmt: skip
+    st.add_argument("--devices", type=_positive_int, default=None, metavar="N",
+                    help="em study: run the starts on the first N JAX devices (default all; "
+                         "on a CPU, N host devices)")  # fmt: skip
     st.set_defaults(fn=cmd_study)
 
     d = sub.add_parser("demo", help="run the seed's studies at a modest size, write a report")
@@ -120,6 +151,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    _host_devices(getattr(args, "devices", None), argv)
     _x64()
     try:
         return int(args.fn(args) or 0)

@@ -42,7 +42,8 @@ def _em(args) -> str:
     from ._tables import em_table
     from .em import em_study
 
-    r = em_study(args.size, out=args.out or os.path.join("out", "em"), seed=args.seed)
+    r = em_study(args.size, out=args.out or os.path.join("out", "em"), seed=args.seed,
+                 devices=getattr(args, "devices", None))  # fmt: skip
     return _wrote(em_table(r), r.files)
 
 
