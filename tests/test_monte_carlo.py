@@ -267,3 +267,14 @@ def test_bad_input():
         jf.monte_carlo(fn, np.ones(3), devices=jax.devices() * 2)
     with pytest.raises(ValueError, match="fn"):
         jf.monte_carlo("run", np.ones(3))
+
+
+def test_cli_devices_option():
+    """``jaxfusion study em --devices N``: a positive count reaches the study's arguments; 0
+    is refused by the parser."""
+    from jaxfusion.cli import build_parser
+
+    assert build_parser().parse_args(["study", "em", "--devices", "2"]).devices == 2
+    assert build_parser().parse_args(["study", "em"]).devices is None
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["study", "em", "--devices", "0"])
