@@ -93,6 +93,11 @@ def _check_batch(batch) -> tuple[list, object, int]:
     leaves, tree = jax.tree_util.tree_flatten(batch)
     if not leaves:
         raise ValueError("batch must hold at least one array (a pytree with array leaves)")
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        raise ValueError(
+            "batch is being traced (monte_carlo inside jax.jit, grad or vmap): monte_carlo "
+            "moves data between the host and the devices; inside a traced function use jax.vmap"
+        )
     leaves = [x if isinstance(x, jax.Array) else np.asarray(x) for x in leaves]
     scalars = [i for i, x in enumerate(leaves) if x.ndim == 0]
     if scalars:
@@ -150,7 +155,9 @@ def monte_carlo(
 
     Each run's value is that of ``jax.vmap(fn)`` on the runs its device received, so equal to
     a single call ``fn(batch[i])`` up to the rounding in which the batched and the single
-    program differ (identical where XLA's programs are the same).
+    program differ (identical where XLA's programs are the same).  ``monte_carlo`` is a
+    driver, not a transformation: it moves each chunk between the host and the devices, so
+    call it outside ``jax.jit`` and ``jax.grad`` (inside them, ``jax.vmap`` is the tool).
 
     Args:
         fn: function of one element of ``batch`` (a pytree of arrays without the leading
@@ -171,9 +178,9 @@ def monte_carlo(
         ``batch`` (as ``jax.vmap``), on the default device of every process.
 
     Raises:
-        ValueError: ``fn`` not callable; an empty ``batch``, a leaf without a leading axis or
-            leaves of different leading sizes; ``devices`` that are not jax devices (or a
-            number out of range); ``batch_size`` not a positive integer.
+        ValueError: ``fn`` not callable; an empty ``batch``, a leaf without a leading axis,
+            leaves of different leading sizes, or a traced ``batch``; ``devices`` that are not
+            jax devices (or a number out of range); ``batch_size`` not a positive integer.
     """
     if not callable(fn):
         raise ValueError(f"fn must be callable, got {type(fn).__name__}")

@@ -267,6 +267,8 @@ def test_bad_input():
         jf.monte_carlo(fn, np.ones(3), devices=jax.devices() * 2)
     with pytest.raises(ValueError, match="fn"):
         jf.monte_carlo("run", np.ones(3))
+    with pytest.raises(ValueError, match="batch is being traced"):
+        jax.jit(lambda b: jf.monte_carlo(fn, b))(np.ones(3))
 
 
 def test_cli_devices_option():
