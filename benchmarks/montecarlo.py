@@ -150,6 +150,11 @@ def main() -> None:
         print(f"{line}{r['ms_per_run']:.2f} ms/run, {r['cores_busy']:.2f} cores", flush=True)
     one = next(r for r in rows if r["config"] == "monte_carlo" and r["devices"] == 1)
     two = next(r for r in rows if r["config"] == "monte_carlo" and r["devices"] == 2)
+    u = max(one["cores_busy"], 1e-9)
+
+    def law(d, c):
+        return min(d * u, c) / u
+
     notes = (
         f"{RUNS} SIM1 runs (simulate + EKF on model 1, {base['samples']} samples each), "
         f"float64, one process with 2 host devices.  *run*: median over {REPEATS} rounds in "
@@ -161,8 +166,13 @@ def main() -> None:
         "2 devices against 1 (`monte_carlo`, one chunk): "
         f"**{one['median_s'] / two['median_s']:.2f}x**; the runs' values agree across the "
         f"`jit(vmap)` and `monte_carlo` rows to {agree:.1e} m.\n\n"
+        f"Scaling: the runs are independent, so `D` devices on `C` cores give at most "
+        f"`min(D u, C) / u`, with `u` = {u:.2f} the cores one device kept busy here: "
+        f"{law(2, 2):.2f}x for 2 devices on this machine's 2 cores, {law(4, 4):.1f}x and "
+        f"{law(8, 8):.1f}x for 4 and 8 devices on 4 and 8 cores, less where the cores share "
+        "memory bandwidth; on GPUs ~`D` while each device's share fills it.  "
         "docs/performance.md (*Monte Carlo over devices*) says why the `NamedSharding` form "
-        "is slow and what 4 and 8 devices should give."
+        "is slow and what limits the scaling."
     )
     js, md = write_results(
         "montecarlo",
