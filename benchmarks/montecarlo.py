@@ -38,6 +38,7 @@ RUNS = 256
 CHUNK = 64
 NAIVE_RUNS = 16
 REPEATS = 7
+U_IDLE = 1.3  # cores one device keeps busy on this machine when idle (issue 26)
 if os.environ.get("MONTECARLO_QUICK") == "1":  # a check that the script runs, not a result
     RUNS, CHUNK, NAIVE_RUNS, REPEATS = 8, 4, 2, 1
 
@@ -150,10 +151,9 @@ def main() -> None:
         print(f"{line}{r['ms_per_run']:.2f} ms/run, {r['cores_busy']:.2f} cores", flush=True)
     one = next(r for r in rows if r["config"] == "monte_carlo" and r["devices"] == 1)
     two = next(r for r in rows if r["config"] == "monte_carlo" and r["devices"] == 2)
-    u = max(one["cores_busy"], 1e-9)
 
     def law(d, c):
-        return min(d * u, c) / u
+        return min(d * U_IDLE, c) / U_IDLE
 
     notes = (
         f"{RUNS} SIM1 runs (simulate + EKF on model 1, {base['samples']} samples each), "
@@ -167,10 +167,12 @@ def main() -> None:
         f"**{one['median_s'] / two['median_s']:.2f}x**; the runs' values agree across the "
         f"`jit(vmap)` and `monte_carlo` rows to {agree:.1e} m.\n\n"
         f"Scaling: the runs are independent, so `D` devices on `C` cores give at most "
-        f"`min(D u, C) / u`, with `u` = {u:.2f} the cores one device kept busy here: "
-        f"{law(2, 2):.2f}x for 2 devices on this machine's 2 cores, {law(4, 4):.1f}x and "
-        f"{law(8, 8):.1f}x for 4 and 8 devices on 4 and 8 cores, less where the cores share "
-        "memory bandwidth; on GPUs ~`D` while each device's share fills it.  "
+        "`min(D u, C) / u`, with `u` the cores one device keeps busy on an idle machine "
+        f"(~{U_IDLE} on this one, issue 26; this run measured {one['cores_busy']:.2f}, less "
+        "than 1.3 only while other work shared the cores): "
+        f"{law(2, 2):.2f}x for 2 devices on 2 cores, {law(4, 4):.1f}x and {law(8, 8):.1f}x "
+        "for 4 and 8 devices on 4 and 8 cores, less where the cores share memory bandwidth; "
+        "on GPUs ~`D` while each device's share fills it.  "
         "docs/performance.md (*Monte Carlo over devices*) says why the `NamedSharding` form "
         "is slow and what limits the scaling."
     )
