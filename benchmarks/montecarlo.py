@@ -38,7 +38,6 @@ RUNS = 256
 CHUNK = 64
 NAIVE_RUNS = 16
 REPEATS = 7
-U_IDLE = 1.3  # cores one device keeps busy on this machine when idle (issue 26)
 if os.environ.get("MONTECARLO_QUICK") == "1":  # a check that the script runs, not a result
     RUNS, CHUNK, NAIVE_RUNS, REPEATS = 8, 4, 2, 1
 
@@ -138,6 +137,55 @@ def measure() -> tuple[list[dict], float]:
     return rows, agree
 
 
+def _notes(rows: list[dict], agree: float) -> str:
+    base = rows[0]
+    one = next(r for r in rows if r["config"] == "monte_carlo" and r["devices"] == 1)
+    two = next(r for r in rows if r["config"] == "monte_carlo" and r["devices"] == 2)
+    u = max(one["cores_busy"], 1.0)  # a device given a core of its own keeps at least it busy
+
+    def law(d, c):
+        return min(d * u, c) / u
+
+    return (
+        f"{RUNS} SIM1 runs (simulate + EKF on model 1, {base['samples']} samples each), "
+        f"float64, one process with 2 host devices.  *run*: median over {REPEATS} rounds in "
+        "which every configuration runs once, after a first call that compiles; *cores*: CPU "
+        "time of the process (all threads) / wall time over its calls; *speedup*: per run, "
+        "against `jit(vmap)` on one device; *out*, *temp*: XLA's buffers of the per-device "
+        "program for one chunk; peak RSS of the process.  The `jit + NamedSharding` row runs "
+        f"{NAIVE_RUNS} runs once.\n\n"
+        "2 devices against 1 (`monte_carlo`, one chunk): "
+        f"**{one['median_s'] / two['median_s']:.2f}x**, {two['cores_busy']:.2f} cores busy "
+        f"against {one['cores_busy']:.2f}; the runs' values agree across the `jit(vmap)` and "
+        f"`monte_carlo` rows to {agree:.1e} m.\n\n"
+        "Scaling: the runs are independent, so `D` devices on `C` cores give at most "
+        f"`min(D u, C) / u`, with `u` = {u:.2f} the cores one device kept busy in this run "
+        "(XLA:CPU runs a loop body's independent kernels concurrently; ~1.3 in issue 26): "
+        f"{law(2, 2):.2f}x for 2 devices on 2 cores, {law(4, 4):.1f}x and {law(8, 8):.1f}x "
+        "for 4 and 8 devices on 4 and 8 cores, less where the cores share memory bandwidth; "
+        "on GPUs ~`D` while each device's share fills it.  docs/performance.md (*Monte Carlo "
+        "over devices*) says why the `NamedSharding` form is slow and what limits the scaling."
+    )
+
+
+COLUMNS = [
+    ("config", "form", "{}"),
+    ("devices", "devices", "{}"),
+    ("runs", "runs", "{}"),
+    ("chunk", "chunk", "{}"),
+    ("first_call_s", "first call [s]", "{:.1f}"),
+    ("median_s", "run [s]", "{:.3f}"),
+    ("min_s", "best [s]", "{:.3f}"),
+    ("ms_per_run", "ms / run", "{:.2f}"),
+    ("speedup", "speedup", "{:.2f}"),
+    ("cores_busy", "cores", "{:.2f}"),
+    ("all_reduces", "all-reduces", "{}"),
+    ("out_MiB", "out [MiB]", "{:.3f}"),
+    ("temp_MiB", "temp [MiB]", "{:.1f}"),
+    ("max_rss_MiB", "peak RSS [MiB]", "{:.0f}"),
+]
+
+
 def main() -> None:
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from _util import machine_info, write_results
@@ -149,55 +197,13 @@ def main() -> None:
         r["speedup"] = base["ms_per_run"] / r["ms_per_run"]
         line = f"{r['config']:>20} on {r['devices']} device(s), chunk {r['chunk']:>3}: "
         print(f"{line}{r['ms_per_run']:.2f} ms/run, {r['cores_busy']:.2f} cores", flush=True)
-    one = next(r for r in rows if r["config"] == "monte_carlo" and r["devices"] == 1)
-    two = next(r for r in rows if r["config"] == "monte_carlo" and r["devices"] == 2)
-
-    def law(d, c):
-        return min(d * U_IDLE, c) / U_IDLE
-
-    notes = (
-        f"{RUNS} SIM1 runs (simulate + EKF on model 1, {base['samples']} samples each), "
-        f"float64, one process with 2 host devices.  *run*: median over {REPEATS} rounds in "
-        "which every configuration runs once, after a first call that compiles; *cores*: CPU "
-        "time of the process (all threads) / wall time over its calls; *speedup*: per run, "
-        "against `jit(vmap)` on one device; *out*, *temp*: XLA's buffers of the per-device "
-        "program for one chunk; peak RSS of the process.  The `jit + NamedSharding` row runs "
-        f"{NAIVE_RUNS} runs once.\n\n"
-        "2 devices against 1 (`monte_carlo`, one chunk): "
-        f"**{one['median_s'] / two['median_s']:.2f}x**; the runs' values agree across the "
-        f"`jit(vmap)` and `monte_carlo` rows to {agree:.1e} m.\n\n"
-        f"Scaling: the runs are independent, so `D` devices on `C` cores give at most "
-        "`min(D u, C) / u`, with `u` the cores one device keeps busy on an idle machine "
-        f"(~{U_IDLE} on this one, issue 26; this run measured {one['cores_busy']:.2f}, less "
-        "than 1.3 only while other work shared the cores): "
-        f"{law(2, 2):.2f}x for 2 devices on 2 cores, {law(4, 4):.1f}x and {law(8, 8):.1f}x "
-        "for 4 and 8 devices on 4 and 8 cores, less where the cores share memory bandwidth; "
-        "on GPUs ~`D` while each device's share fills it.  "
-        "docs/performance.md (*Monte Carlo over devices*) says why the `NamedSharding` form "
-        "is slow and what limits the scaling."
-    )
     js, md = write_results(
         "montecarlo",
         rows,
         title=f"Monte Carlo: {RUNS} SIM1 runs on 1 and 2 host devices",
-        columns=[
-            ("config", "form", "{}"),
-            ("devices", "devices", "{}"),
-            ("runs", "runs", "{}"),
-            ("chunk", "chunk", "{}"),
-            ("first_call_s", "first call [s]", "{:.1f}"),
-            ("median_s", "run [s]", "{:.3f}"),
-            ("min_s", "best [s]", "{:.3f}"),
-            ("ms_per_run", "ms / run", "{:.2f}"),
-            ("speedup", "speedup", "{:.2f}"),
-            ("cores_busy", "cores", "{:.2f}"),
-            ("all_reduces", "all-reduces", "{}"),
-            ("out_MiB", "out [MiB]", "{:.3f}"),
-            ("temp_MiB", "temp [MiB]", "{:.1f}"),
-            ("max_rss_MiB", "peak RSS [MiB]", "{:.0f}"),
-        ],
+        columns=COLUMNS,
         machine=machine,
-        notes=notes,
+        notes=_notes(rows, agree),
     )
     print(f"wrote {js} and {md}")
 
