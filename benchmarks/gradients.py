@@ -46,12 +46,12 @@ TARGETS = {"grad_x_forward": 4.0, "x_dynamax": 10.0, "jacfwd2_x_forward": 3.0, "
 
 def _setup(data: str, n: int):
     """Model 1 and the plain model with their parameters ``{"Q", "k"}``, and ``ys, us``."""
+    import _model1_plain as P
     import equinox as eqx
     import jax
     import jax.numpy as jnp
     import numpy as np
 
-    import _model1_plain as P
     import jaxfusion as jf
 
     d = np.load(data)
@@ -89,7 +89,6 @@ def worker_jaxfusion(data: str) -> dict:
 
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
-
     from _util import compile_timed
 
     import jaxfusion as jf
@@ -106,7 +105,7 @@ def worker_jaxfusion(data: str) -> dict:
             "forward": (of_Q, p0["Q"]),
             "grad_Q": (jax.grad(of_Q), p0["Q"]),
             "grad_k": (jax.grad(of_k), p0["k"]),
-            "jvp_k": (lambda k, of_k=of_k: jax.jvp(of_k, (k,), (dk,)), p0["k"]),
+            "jvp_k": (lambda k, of_k=of_k, dk=dk: jax.jvp(of_k, (k,), (dk,)), p0["k"]),
             "jacfwd_k": (jax.jacfwd(of_k), p0["k"]),
             "hessian_k": (jax.hessian(of_k), p0["k"]),
         }
@@ -121,12 +120,11 @@ def worker_dynamax(data: str) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    import _model1_plain as P
     import jax.numpy as jnp
     import numpy as np
-    from dynamax.nonlinear_gaussian_ssm import ParamsNLGSSM, extended_kalman_filter
-
-    import _model1_plain as P
     from _util import compile_timed
+    from dynamax.nonlinear_gaussian_ssm import ParamsNLGSSM, extended_kalman_filter
 
     d = np.load(data)
     ys, us = jnp.asarray(d["y"][:N]), jnp.asarray(d["u"][:N])
@@ -261,7 +259,9 @@ def main() -> None:
                 )
     agree = max(
         abs(a - b) / max(abs(b), 1e-300)
-        for a, b in zip(jfx["rows"]["plain_grad_Q"]["value"], dx["rows"]["plain_grad_Q"]["value"])
+        for a, b in zip(
+            jfx["rows"]["plain_grad_Q"]["value"], dx["rows"]["plain_grad_Q"]["value"], strict=True
+        )
     )
     g = {r["what"] + "|" + r["model"]: r for r in rows if r["impl"] == "jaxfusion"}
     m1 = lambda w: g[names[w] + "|model 1 (structured)"]  # noqa: E731
@@ -284,7 +284,7 @@ def main() -> None:
         for r in long
     )
     check_lines = "\n".join(f"| {c} | {'yes' if ok else 'no'} |" for c, ok in checks)
-    notes = f"""One process per configuration, pinned to one core with single-threaded XLA (`_util.one_core`).
+    notes = f"""One process per configuration, pinned to one core (`_util.one_core`).
 SIM1 record (`filters.make_data`), N = {N} samples, float64.  *µs / step*: minimum CPU time of
 the process over {7} runs after compilation and a warm-up, divided by N; *x forward*: against the
 same implementation's forward log-likelihood; *compile*: trace + lower + compile of that one

@@ -3,6 +3,7 @@
     jaxfusion simulate --scenario SIM2 [--size tiny|small|full] --out DIR
     jaxfusion study observers --scenario SIM1 [--size tiny|small|full] [--no-timing] --out DIR
     jaxfusion study covariance | em | calibration [--size tiny|small|full] --out DIR
+    jaxfusion study em --devices 2      # the starts over 2 devices (CPU: 2 host devices)
     jaxfusion estimate --data FILE --observer OBS1 --out DIR
     jaxfusion calibrate --data FILE
     jaxfusion demo [--size tiny|small|full] [--no-timing] --out DIR
@@ -16,6 +17,7 @@ on stderr and exits with status 2.  The CLI runs JAX in float64.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -26,6 +28,32 @@ def _x64():
     import jax
 
     jax.config.update("jax_enable_x64", True)
+
+
+def _positive_int(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
+    return n
+
+
+def _host_devices(n: int | None, argv) -> None:
+    """Run again with ``n`` CPU devices when ``--devices n`` asks for more than JAX has on a
+    CPU.  XLA's CPU backend makes ``--xla_force_host_platform_device_count`` devices, reading
+    the flag when JAX starts, and importing jaxfusion has started it; so a command-line run
+    replaces itself by a fresh process with the flag set.  A call of :func:`main` from Python
+    (``argv`` given) is left alone: :func:`jaxfusion.monte_carlo` then reports the count."""
+    if n is None or argv is not None:
+        return
+    import jax
+
+    flag = "--xla_force_host_platform_device_count"
+    flags = os.environ.get("XLA_FLAGS", "")
+    if jax.device_count() >= n or jax.default_backend() != "cpu" or flag in flags:
+        return
+    env = dict(os.environ, XLA_FLAGS=f"{flags} {flag}={n}".strip())
+    sys.stdout.flush()
+    os.execve(sys.executable, [sys.executable, "-m", "jaxfusion", *sys.argv[1:]], env)
 
 
 def cmd_simulate(args) -> int:
@@ -175,6 +203,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_false",
         help="observers study: do not time the online steps",
     )
+    st.add_argument(
+        "--devices",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="em study: run the starts on the first N JAX devices (default all; on a CPU, "
+        "N host devices)",
+    )
     st.set_defaults(fn=cmd_study)
 
     d = sub.add_parser("demo", help="run the seed's studies at a modest size, write a report")
@@ -217,6 +253,7 @@ def main(argv=None) -> int:
         args = build_parser().parse_args(argv)
     except _UsageError as e:
         return _fail(str(e))
+    _host_devices(getattr(args, "devices", None), argv)
     _x64()
     try:
         _check_out(args)
