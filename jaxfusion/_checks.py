@@ -69,6 +69,17 @@ def check_positive(name: str, value, strict: bool = True) -> None:
         raise ValueError(f"{name} must be finite and {rel}, got {value}")
 
 
+def check_count(name: str, value, minimum: int = 1) -> int:
+    """``value`` as an ``int`` >= ``minimum``; a non-integral number (``1.7``) or a bool is
+    refused rather than truncated."""
+    ok = isinstance(value, int | np.integer) and not isinstance(value, bool)
+    if not ok and isinstance(value, float | np.floating) and float(value).is_integer():
+        ok = True
+    if not ok or int(value) < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
 def check_finite(name: str, x) -> None:
     """Raise ``ValueError`` if a concrete array contains NaN or inf."""
     if x is None or not is_concrete(x):

@@ -455,3 +455,16 @@ def test_calibration_reading_of_1e300_is_named(tmp_path, key, match):
     np.savez(tmp_path / "bad.npz", **cols)
     with pytest.raises(ValueError, match=match):
         cal.load_calibration_data(tmp_path / "bad.npz")
+
+
+@pytest.mark.parametrize("bad", [1.7, 0, -2, True, "3"])
+def test_em_iteration_counts_must_be_whole_numbers(bad):
+    model = jf.NonlinearGaussianSSM(
+        lambda x, u: 0.9 * x, lambda x, u: x, jnp.eye(1), jnp.eye(1), jnp.zeros(1), jnp.eye(1)
+    )
+    ys = jnp.ones((5, 1))
+    with pytest.raises(ValueError, match="max_iter must be an integer >= 1"):
+        jf.tuning.em(model, ys, max_iter=bad)
+    with pytest.raises(ValueError, match="m must be an integer >= 1"):
+        jf.tuning.em(model, ys, m=bad)
+    assert jf.tuning.em(model, ys, max_iter=2.0).log_likelihoods.shape == (3,)

@@ -33,7 +33,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._checks import check_positive, check_spd
+from .._checks import check_count, check_positive, check_spd
 from .._monte_carlo import monte_carlo
 from .._types import Array, Float
 from ..filters import _batched as bl
@@ -90,10 +90,8 @@ def _check(model, ys, max_iter, m, gamma):
     N = jnp.shape(ys)[0]
     if N < 3:
         raise ValueError(f"ys must have at least 3 samples for EM, got {N}")
-    if int(max_iter) < 1:
-        raise ValueError(f"max_iter must be >= 1, got {max_iter}")
-    if int(m) < 1:
-        raise ValueError(f"m must be >= 1, got {m}")
+    check_count("max_iter", max_iter)
+    check_count("m", m)
     check_positive("gamma", gamma, strict=False)
 
 
