@@ -33,6 +33,7 @@ nav:
           - benchmarks/results/simulate.md
           - benchmarks/results/tuning.md
           - benchmarks/results/tuning_all_cores.md
+          - benchmarks/results/gradients.md
           - benchmarks/results/montecarlo.md
   - Command line: cli.md
   - File formats: formats.md

@@ -207,6 +207,7 @@ def _run(python: str, *args: str, env: dict | None = None) -> dict:
 
 
 def main() -> None:
+    import numpy as np
     from _util import machine_info, write_results
 
     if not os.path.exists(REF_PY):
@@ -257,12 +258,9 @@ def main() -> None:
                         "compile_s": r["compile_s"],
                     }
                 )
-    agree = max(
-        abs(a - b) / max(abs(b), 1e-300)
-        for a, b in zip(
-            jfx["rows"]["plain_grad_Q"]["value"], dx["rows"]["plain_grad_Q"]["value"], strict=True
-        )
-    )
+    a = np.asarray(jfx["rows"]["plain_grad_Q"]["value"])
+    b = np.asarray(dx["rows"]["plain_grad_Q"]["value"])
+    agree = float(np.linalg.norm(a - b) / np.linalg.norm(b))
     g = {r["what"] + "|" + r["model"]: r for r in rows if r["impl"] == "jaxfusion"}
     m1 = lambda w: g[names[w] + "|model 1 (structured)"]  # noqa: E731
     pl = lambda w: g[names[w] + "|plain f/h (jacfwd)"]  # noqa: E731
@@ -290,7 +288,8 @@ the process over {7} runs after compilation and a warm-up, divided by N; *x forw
 same implementation's forward log-likelihood; *compile*: trace + lower + compile of that one
 function.  Fast path: {jfx["fast_path"]} (the *fast path off* rows: `JAXFUSION_ONE_KERNEL=0`).
 dynamax gets the plain `f`/`h` and the constant `Qx` (as in `filters.py`); its gradient with
-respect to `Qx` agrees with jaxfusion's plain-model gradient to {agree:.1e} (relative, first row).
+respect to `Qx` differs from jaxfusion's plain-model gradient by {agree:.1e} (norm-wise,
+relative, first row; the peers filter the first, ill-conditioned samples differently: filters.md).
 
 **Targets**
 
