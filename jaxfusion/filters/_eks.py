@@ -133,11 +133,8 @@ def eks(
 
     The one-step predicted covariances must be positive definite (they are whenever ``Q`` is,
     or ``F_k`` is nonsingular).  Jitted internally; safe under ``jit``, ``vmap`` and ``grad``.
-    Derivatives with respect to every array of the model (``Q``, ``R``, ``m0``, ``P0`` and the
-    arrays inside ``f``, ``h``, ``G``) are plain JAX autodiff, in both modes; on a CPU the
-    gradient's forward and backward passes and a JVP each run as one compiled kernel, like
-    the filter, and reverse mode stores only the filter's state per sample (the step is
-    recomputed backwards): figures in ``benchmarks/results/gradients.md``.
+    Derivatives with respect to every array of the model: as for
+    :func:`~jaxfusion.filters.ekf` (plain autodiff, run as kernels on a CPU).
     A diverged run is not an error here: its means and covariances are NaN or inf from some
     sample on; :func:`~jaxfusion.filters.check_finite` finds the first such sample.
     """
