@@ -134,6 +134,24 @@ def test_switching_the_fast_path_off_gives_the_same_values(cpu, monkeypatch):
     assert _events_executed(jax.jit(lambda y, u: fn(y, u).smoothed_means), ys, us) >= N
 
 
+def test_switching_the_fast_path_off_gives_the_same_gradient(cpu, monkeypatch):
+    if not _xla.fast_path_enabled():
+        pytest.skip("already off")
+    rb = jf.robot.TwoLinkFlexible()
+    model = jf.models.nonlinear(rb, 5e-4)
+    ys = 1e-3 * jax.random.normal(jax.random.key(2), (N, model.ny))
+    us = jnp.ones((N, 2))
+
+    def loglik(Q):
+        return jf.ekf(eqx.tree_at(lambda m: m.Q, model, Q), ys, us).log_likelihood
+
+    on = jax.jit(jax.grad(loglik))(model.Q)
+    monkeypatch.setenv(_xla.ENV_VAR, "0")
+    off = jax.jit(jax.grad(lambda Q: loglik(Q)))(model.Q)
+    # Rounding only (see the values' test above), amplified by the stiff model's first updates.
+    np.testing.assert_allclose(on, off, rtol=1e-8, atol=1e-9 * float(np.abs(off).max()))
+
+
 def test_the_pinned_jax_records_every_thunk(cpu):
     pinned = (pathlib.Path(__file__).parent.parent / "constraints" / "pinned.txt").read_text()
     if f"jax=={jax.__version__}\n" not in pinned:
