@@ -271,12 +271,13 @@ def test_bad_input():
         jax.jit(lambda b: jf.monte_carlo(fn, b))(np.ones(3))
 
 
-def test_cli_devices_option():
+def test_cli_devices_option(capsys):
     """``jaxfusion study em --devices N``: a positive count reaches the study's arguments; 0
-    is refused by the parser."""
-    from jaxfusion.cli import build_parser
+    is refused with the command line's one-line error (exit status 2)."""
+    from jaxfusion.cli import build_parser, main
 
     assert build_parser().parse_args(["study", "em", "--devices", "2"]).devices == 2
     assert build_parser().parse_args(["study", "em"]).devices is None
-    with pytest.raises(SystemExit):
-        build_parser().parse_args(["study", "em", "--devices", "0"])
+    assert main(["study", "em", "--devices", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("jaxfusion: error: argument --devices"), err
