@@ -115,32 +115,34 @@ def test_scans_run_as_one_kernel_on_cpu(cpu, name):
         assert events >= N, f"{name}: {events} thunks executed over {N} steps"
 
 
-def test_switching_the_fast_path_off_gives_the_same_values(cpu, monkeypatch):
+def _model1_record(seed):
+    """Model 1 of the default robot and a small noise record for it, with the fast path on."""
     if not _xla.fast_path_enabled():
         pytest.skip("already off")
-    rb = jf.robot.TwoLinkFlexible()
-    model = jf.models.nonlinear(rb, 5e-4)
-    ys = 1e-3 * jax.random.normal(jax.random.key(1), (N, model.ny))
-    us = jnp.ones((N, 2))
+    model = jf.models.nonlinear(jf.robot.TwoLinkFlexible(), 5e-4)
+    return model, 1e-3 * jax.random.normal(jax.random.key(seed), (N, model.ny)), jnp.ones((N, 2))
+
+
+def _equal_up_to_rounding(a, b):
+    # Rounding only: the two programs may contract or order a few operations differently,
+    # and the stiff model amplifies that to ~1e-11 of an array's scale.
+    np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-9 * float(np.abs(b).max()))
+
+
+def test_switching_the_fast_path_off_gives_the_same_values(cpu, monkeypatch):
+    model, ys, us = _model1_record(1)
     on = jf.eks(model, ys, us)
     monkeypatch.setenv(_xla.ENV_VAR, "0")
     assert not _xla.fast_path_enabled()
     fn = jax.jit(lambda y, u: jf.eks(model, y, u))
     off = fn(ys, us)
     for a, b in zip(jax.tree_util.tree_leaves(on), jax.tree_util.tree_leaves(off), strict=True):
-        # Rounding only: the two programs may contract or order a few operations differently,
-        # and the stiff model amplifies that to ~1e-11 of an array's scale.
-        np.testing.assert_allclose(a, b, rtol=1e-8, atol=1e-9 * float(np.abs(b).max()))
+        _equal_up_to_rounding(a, b)
     assert _events_executed(jax.jit(lambda y, u: fn(y, u).smoothed_means), ys, us) >= N
 
 
 def test_switching_the_fast_path_off_gives_the_same_gradient(cpu, monkeypatch):
-    if not _xla.fast_path_enabled():
-        pytest.skip("already off")
-    rb = jf.robot.TwoLinkFlexible()
-    model = jf.models.nonlinear(rb, 5e-4)
-    ys = 1e-3 * jax.random.normal(jax.random.key(2), (N, model.ny))
-    us = jnp.ones((N, 2))
+    model, ys, us = _model1_record(2)
 
     def loglik(Q):
         return jf.ekf(eqx.tree_at(lambda m: m.Q, model, Q), ys, us).log_likelihood
@@ -148,8 +150,7 @@ def test_switching_the_fast_path_off_gives_the_same_gradient(cpu, monkeypatch):
     on = jax.jit(jax.grad(loglik))(model.Q)
     monkeypatch.setenv(_xla.ENV_VAR, "0")
     off = jax.jit(jax.grad(lambda Q: loglik(Q)))(model.Q)
-    # Rounding only (see the values' test above), amplified by the stiff model's first updates.
-    np.testing.assert_allclose(on, off, rtol=1e-8, atol=1e-9 * float(np.abs(off).max()))
+    _equal_up_to_rounding(on, off)
 
 
 def test_the_pinned_jax_records_every_thunk(cpu):
