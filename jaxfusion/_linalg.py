@@ -13,7 +13,8 @@ their neighbours (and float32 is never rounded through TF32 on GPUs):
   (:func:`cholesky_entries`, :func:`forward_rows`, :func:`backward_rows`): a matrix is a nested
   list of its entries, each a scalar or an array of any shape (one value per particle, per
   sample of a stack, ...), so ``n`` small factorisations become elementwise arithmetic;
-- :func:`solve2`, a 2 x 2 system in closed form.
+- :func:`solve2`, a 2 x 2 system in closed form;
+- :func:`tria`, the triangular square root of ``A A^T`` (square-root filters).
 
 Public JAX API only; every layer of the package may import this module (it sits below all).
 """
@@ -33,6 +34,7 @@ __all__ = [
     "forward_rows",
     "small_matmul",
     "solve2",
+    "tria",
 ]
 
 MAX_UNROLLED_INNER = 16
@@ -187,3 +189,20 @@ def solve2(M: Float[Array, "2 2"], b: Float[Array, " 2"]) -> Float[Array, " 2"]:
     """``M^{-1} b`` for a nonsingular 2 x 2 ``M`` in closed form (Cramer's rule)."""
     det = M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]
     return jnp.stack([M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]]) / det
+
+
+def tria(A: Float[Array, "n m"]) -> Float[Array, "n n"]:
+    r"""Lower-triangular square root of :math:`A A^\top`: ``L`` with ``L L^T = A A^T``,
+    ``L_ii >= 0``, from a QR factorisation of ``A^T`` (never forming ``A A^T``).
+
+    The building block of square-root filters: a sum of covariances
+    ``S1 S1^T + S2 S2^T`` has the factor ``tria([S1, S2])``, with the conditioning of the
+    factors rather than of their square.  Needs ``m >= n``; differentiable where ``A`` has
+    full row rank.
+    """
+    n, m = A.shape
+    if m < n:
+        raise ValueError(f"tria needs at least as many columns as rows, got shape {A.shape}")
+    R = jnp.linalg.qr(A.T, mode="r")  # (n, n) upper, A^T = Q R, A A^T = R^T R
+    sign = jnp.where(jnp.diagonal(R) < 0, -1.0, 1.0).astype(A.dtype)
+    return (R * sign[:, None]).T
