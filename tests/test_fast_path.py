@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_small_ops import _arm_problem
 
 import jaxfusion as jf
 from jaxfusion import _xla
@@ -75,6 +76,11 @@ def _programs():
     def loglik(m):
         return lambda Q: jf.ekf(eqx.tree_at(lambda m: m.Q, m, Q), ys1, us1).log_likelihood
 
+    # A model written in plain jnp (solve, inv, @, .at[].set): _xla.fusible rewrites it.
+    arm, k, Q, _, _ = _arm_problem()
+    ys_arm, us_arm = 1e-2 * jnp.ones((N, 4)), jnp.ones((N, 2))
+    arm_loglik = lambda k: jf.ekf(arm(k, Q), ys_arm, us_arm).log_likelihood  # noqa: E731
+
     return {
         "model 1 EKF": (jax.jit(lambda y, u: jf.ekf(m1, y, u).filtered_means), *z(m1, 2)),
         "model 1 EKS": (jax.jit(lambda y, u: jf.eks(m1, y, u).smoothed_covs), *z(m1, 2)),
@@ -84,6 +90,8 @@ def _programs():
         # Derivatives run as kernels too: the gradient's forward and backward passes, the JVP.
         "model 1 EKF gradient": (jax.jit(jax.grad(loglik(m1))), m1.Q),
         "model 1 EKF JVP": (jax.jit(lambda Q: jax.jvp(loglik(m1), (Q,), (Q,))), m1.Q),
+        "plain model EKF": (jax.jit(arm_loglik), k),
+        "plain model EKF gradient": (jax.jit(jax.grad(arm_loglik)), k),
         "particle filter": (
             jax.jit(lambda y, u: jf.particle_filter(m2, y, u, key, 64, proposal="bootstrap").means),
             *z(m2, 2),

@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
@@ -28,8 +29,10 @@ from .._batching import batch_specialised
 from .._linalg import backward_rows, cholesky_entries, forward_rows
 from .._linalg import small_matmul as _mm
 from .._types import Array, Float
+from .._xla import fusible
 
 __all__ = [
+    "fused_functions",
     "measurement_update",
     "predict",
     "process_cov",
@@ -61,6 +64,27 @@ def value_and_jacobian(
 
     J, y = jax.jacfwd(both, has_aux=True)(x)
     return y, J
+
+
+def fused_functions(model):
+    """``model`` with each of ``f``, ``h``, ``G`` that has no structure hook passed through
+    :func:`~jaxfusion._xla.fusible`: a plain ``jnp`` model's small ``solve``, ``inv``, ``@`` and
+    ``.at[...].set`` become elementwise arithmetic, so the filter's scan can still compile as
+    one kernel (same values up to rounding).  Functions with a ``value_and_jacobian`` /
+    ``process_cov`` hook are written for speed already and stay as they are.  For use inside
+    a traced filter only (the wrappers are not part of the model's pytree of arrays)."""
+    swaps = {}
+    for name, hook in (
+        ("f", "value_and_jacobian"),
+        ("h", "value_and_jacobian"),
+        ("G", "process_cov"),
+    ):
+        fn = getattr(model, name)
+        if fn is not None and getattr(fn, hook, None) is None:
+            swaps[name] = fusible(fn)
+    if not swaps:
+        return model
+    return eqx.tree_at(lambda m: [getattr(m, k) for k in swaps], model, list(swaps.values()))
 
 
 def _symmetrise(P: Float[Array, "n n"]) -> Float[Array, "n n"]:

@@ -33,7 +33,7 @@ import numpy as np
 from .._types import Array, Float
 from .._xla import one_kernel
 from ..ssm import FilterResult, NonlinearGaussianSSM
-from ._core import _symmetrise, measurement_update, predict, process_cov
+from ._core import _symmetrise, fused_functions, measurement_update, predict, process_cov
 from ._inputs import check_output_shapes, prepare, working_dtype
 from ._online import OnlineArgs, aot_compile
 
@@ -100,7 +100,7 @@ def _init(model: NonlinearGaussianSSM) -> EKFState:
 def _forward(model, ys, us, q_scale, Rs, keep_F: bool = False):
     """Run the EKF scan (traced): the :class:`FilterResult`, and with ``keep_F`` also the
     Jacobians ``F_k (N, nx, nx)`` of the predictions."""
-    model = model.astype(working_dtype(model))
+    model = fused_functions(model.astype(working_dtype(model)))
     N = ys.shape[0]
     u0 = jnp.zeros((0,), model.m0.dtype) if us is None else us[0]
     check_output_shapes(model, model.m0, u0)
