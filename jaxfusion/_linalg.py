@@ -67,6 +67,15 @@ def _mm_elementwise(A, B):
     if B.ndim == 1:
         return (A * B[None, :]).sum(axis=1)
     (m, k), n = A.shape, B.shape[1]
+    # No rank-3 intermediate with a unit dimension: XLA folds the reshapes around its
+    # reductions into multi-dimensional reductions over that dimension, on which the
+    # one-kernel emitter aborts (ir_emitter.cc: "All or none of the slices ...").
+    if k == 1:
+        return A * B
+    if m == 1:
+        return (B.T * A).sum(axis=1).reshape(1, n)
+    if n == 1:
+        return (A * B.T).sum(axis=1).reshape(m, 1)
     # New axes by reshape, not indexing: a reshape transposes to a reshape, an inserted axis
     # to a sum over a dimension of size 1.
     a = jnp.broadcast_to(A.reshape(m, 1, k), (m, n, k))

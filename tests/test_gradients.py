@@ -283,3 +283,30 @@ def test_float32_gradient_is_finite_and_close_to_float64():
     for k in ("Q", name):
         scale = float(jnp.abs(g64[k]).max())
         np.testing.assert_allclose(g32[k], g64[k], atol=5e-2 * scale)
+
+
+_EAGER = """
+import jax, jax.numpy as jnp, equinox as eqx
+jax.config.update("jax_enable_x64", True)
+import jaxfusion as jf
+F = jnp.array([[1.0, 0.1], [0.0, 1.0]])
+lin = jf.NonlinearGaussianSSM(lambda x, u: F @ x, lambda x, u: x[:1], 0.01 * jnp.eye(2),
+                              0.1 * jnp.eye(1), jnp.zeros(2), jnp.eye(2))
+m1 = jf.models.nonlinear(jf.robot.TwoLinkFlexible(), 5e-4)
+for m, ys, us in ((lin, jnp.ones((20, 1)), None),
+                  (m1, 1e-3 * jnp.ones((30, m1.ny)), jnp.ones((30, 2)))):
+    loss = lambda R: jnp.sum(jf.eks(eqx.tree_at(lambda a: a.R, m, R), ys, us).smoothed_means)
+    eager, traced = jax.grad(loss)(m.R), jax.jit(jax.grad(loss))(m.R)
+    assert jnp.allclose(eager, traced, rtol=1e-9, atol=0), (eager, traced)
+print("ok")
+"""
+
+
+def test_eager_smoother_gradient_compiles_and_equals_the_jitted_one():
+    # Outside jit, JAX compiles the gradient's halves as programs of their own, whose calls
+    # receive integer residuals; tagging those made XLA abort the process (hence a subprocess).
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-c", _EAGER], capture_output=True, text=True)
+    assert run.returncode == 0 and run.stdout.strip() == "ok", run.stderr[-2000:]

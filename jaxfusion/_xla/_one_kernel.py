@@ -121,6 +121,19 @@ def _compilable(module, op, seen) -> bool:
     return True
 
 
+def _integer_scalar_operand(call) -> bool:
+    """Whether ``call`` takes an integer scalar.  A derivative's call built outside ``jit`` (an
+    eager ``jax.grad``) receives such residuals -- loop counters, a platform index -- which XLA's
+    simplifications can leave without uses inside the callee, and the legacy emitter aborts the
+    process on a callee parameter without uses (``ir_emitter.cc``: "All or none of the slices
+    should have an explicit index"); such a call stays an ordinary one."""
+    for v in call.operands:
+        t = ir.ShapedType(v.type)
+        if t.has_rank and t.rank == 0 and str(t.element_type).startswith(("i", "ui")):
+            return True
+    return False
+
+
 def _operation(value):
     owner = value.owner
     return owner.operation if hasattr(owner, "operation") else owner
@@ -131,7 +144,7 @@ def _tag_call(module, call) -> None:
     an optimisation barrier on its operands: it keeps XLA from propagating constant arguments
     into the callee, which would leave parameters without uses (the legacy emitter aborts on
     those)."""
-    if not _compilable(module, _callee(module, call), set()):
+    if _integer_scalar_operand(call) or not _compilable(module, _callee(module, call), set()):
         return
     attrs = {}
     if "mhlo.frontend_attributes" in call.attributes:

@@ -188,7 +188,7 @@ def ekf_init(model: NonlinearGaussianSSM) -> EKFState:
 
 
 def _ekf_step_impl(model, state, y, u, q_scale, R):
-    model = model.astype(working_dtype(model))
+    model = fused_functions(model.astype(working_dtype(model)))
     dtype = model.m0.dtype
     ny = model.ny
     y = jnp.asarray(y)
