@@ -6,6 +6,11 @@
   (lowest latency in a robot loop).
 - :func:`measurement_update`, :func:`predict`: the pure building blocks (also used by the
   particle filter's EKF proposal).
+- :func:`sigma_point_filter`, :func:`sigma_point_smoother` (any rule; ``square_root=True`` for
+  the Cholesky-factor form), :func:`ukf`, :func:`uks` (the unscented rule),
+  :func:`sigma_point_init`, :func:`sigma_point_step` (online); the rules :class:`Unscented`,
+  :class:`Cubature`, :class:`GaussHermite` (base :class:`SigmaPointRule`) and
+  :func:`statistical_linearisation`, :func:`sigma_points`.
 - :func:`particle_filter`, :func:`pf_init`, :func:`pf_step`, :class:`ParticleFilterState`,
   :class:`ParticleFilterResult`: particle filter; proposals :class:`EKFProposal`
   (``linearise_at="particles" | "mean"``) and :class:`Bootstrap`; resampling schemes
@@ -55,3 +60,15 @@ from ._pole_placement import default_poles as default_poles
 from ._pole_placement import design_observer as design_observer
 from ._pole_placement import linear_observer_from_model as linear_observer_from_model
 from ._pole_placement import place_poles as place_poles
+from ._sigma_point import sigma_point_filter as sigma_point_filter
+from ._sigma_point import sigma_point_init as sigma_point_init
+from ._sigma_point import sigma_point_smoother as sigma_point_smoother
+from ._sigma_point import sigma_point_step as sigma_point_step
+from ._sigma_point import ukf as ukf
+from ._sigma_point import uks as uks
+from ._sigma_rules import Cubature as Cubature
+from ._sigma_rules import GaussHermite as GaussHermite
+from ._sigma_rules import SigmaPointRule as SigmaPointRule
+from ._sigma_rules import Unscented as Unscented
+from ._sigma_rules import sigma_points as sigma_points
+from ._sigma_rules import statistical_linearisation as statistical_linearisation

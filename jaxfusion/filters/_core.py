@@ -217,12 +217,36 @@ def measurement_update(
         ``log N(y; h(m, u), H P H^T + R)`` over the observed components.
     """
     y_pred, H = value_and_jacobian(h, m, u)
+    HP = _mm(H, P)  # (ny, nx); P symmetric so (P H^T)^T
+    S = _symmetrise(_mm(HP, H.T) + R)  # S = H P H^T + R = L L^T
+    return linear_gaussian_update(m, P, y, y_pred, H, HP, S, R, symmetrise=symmetrise)
+
+
+def linear_gaussian_update(
+    m: Float[Array, " nx"],
+    P: Float[Array, "nx nx"],
+    y: Float[Array, " ny"],
+    y_pred: Float[Array, " ny"],
+    H: Float[Array, "ny nx"],
+    HP: Float[Array, "ny nx"],
+    S: Float[Array, "ny ny"],
+    R: Float[Array, "ny ny"],
+    *,
+    symmetrise: bool = True,
+) -> tuple[Float[Array, " nx"], Float[Array, "nx nx"], Float[Array, ""]]:
+    r"""The update of :func:`measurement_update` for a measurement linearised as
+    ``y ~ y_pred + H (x - m) + e``, ``e ~ N(0, R)``, given ``H P`` and ``S = H P H^T + R``
+    (symmetric): masking of missing components, gain, Joseph form and log-likelihood, as
+    documented there.
+
+    Shared by the EKF (``H`` the Jacobian) and the sigma-point filters (``H = A``, ``HP = C^T``,
+    ``S = S_y + R`` and ``R + Omega`` in place of ``R`` from the statistical linearisation,
+    :func:`~jaxfusion.filters.statistical_linearisation`, for which ``S = A P A^T + R +
+    Omega``: the same Gaussian update, exact for that linearisation).
+    """
     observed = ~jnp.isnan(y)
     o = observed.astype(P.dtype)
     r = jnp.where(observed, jnp.where(observed, y, 0) - y_pred, 0)
-
-    HP = _mm(H, P)  # (ny, nx); P symmetric so (P H^T)^T
-    S = _symmetrise(_mm(HP, H.T) + R)  # S = H P H^T + R = L L^T
     # Missing components masked on H P and S, not on H and R: R stays the model's (one matrix
     # for a whole batch, not one per run under vmap).
     S = S * (o[:, None] * o[None, :]) + jnp.diag(1 - o)

@@ -97,16 +97,19 @@ def _init(model: NonlinearGaussianSSM) -> EKFState:
     return EKFState(model.m0, model.P0, jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
 
 
-def _forward(model, ys, us, q_scale, Rs, keep_F: bool = False):
+def _forward(model, ys, us, q_scale, Rs, keep_F: bool = False, step_fn=None):
     """Run the EKF scan (traced): the :class:`FilterResult`, and with ``keep_F`` also the
-    Jacobians ``F_k (N, nx, nx)`` of the predictions."""
+    Jacobians ``F_k (N, nx, nx)`` of the predictions.  ``step_fn`` replaces :func:`_step`
+    (same signature; the sigma-point filter's step)."""
     model = model.astype(working_dtype(model))
     N = ys.shape[0]
     u0 = jnp.zeros((0,), model.m0.dtype) if us is None else us[0]
     check_output_shapes(model, model.m0, u0)
 
+    step_fn = _step if step_fn is None else step_fn
+
     def step(state, inputs):
-        return _step(model, state, inputs, keep_F)
+        return step_fn(model, state, inputs, keep_F)
 
     # One kernel on CPU (_xla.one_kernel): the step's ~60 small operations would otherwise
     # each be dispatched separately by XLA:CPU's runtime, which costs more than they compute.
@@ -188,6 +191,14 @@ def ekf_init(model: NonlinearGaussianSSM) -> EKFState:
 
 
 def _ekf_step_impl(model, state, y, u, q_scale, R):
+    model, state, y, u, q_scale, R = _step_args(model, state, y, u, q_scale, R)
+    new, (m_f, P_f, _, _) = _step(model, state, (y, u, q_scale, R))
+    return new, m_f, P_f
+
+
+def _step_args(model, state, y, u, q_scale, R):
+    """The arguments of an online step (:func:`ekf_step` and the sigma-point step), checked
+    (``ValueError`` naming the argument) and cast to the model's working dtype."""
     model = model.astype(working_dtype(model))
     dtype = model.m0.dtype
     ny = model.ny
@@ -215,8 +226,7 @@ def _ekf_step_impl(model, state, y, u, q_scale, R):
         jnp.asarray(state.log_likelihood, dtype),
         jnp.asarray(state.step, jnp.int32),
     )
-    new, (m_f, P_f, _, _) = _step(model, state, (y.astype(dtype), u, q_scale, R))
-    return new, m_f, P_f
+    return model, state, y.astype(dtype), u, q_scale, R
 
 
 class _ArrayLeaf:

@@ -50,7 +50,7 @@ def _rts_step(model, carry, inputs):
     substitutions for ``J_k^T`` are unrolled (``_core._solve_unrolled``, as in the EKF
     update)."""
     ms_next, Ps_next = carry
-    m_f, P_f, m_pn, P_pn, F, *u_q = inputs
+    m_f, P_f, m_pn, P_pn, F, *u_q = inputs  # u_q: (u_k, q_k) or (u_k, q_k, Omega_k)
     nx = m_f.shape[0]
     FP = _mm(F, P_f)
     # J_k^T = P_{k+1|k}^{-1} F_k P_{k|k}; the whitened-vector terms are not needed (any r;
@@ -62,16 +62,20 @@ def _rts_step(model, carry, inputs):
     else:  # the positive semidefinite sum (module docstring)
         q = u_q[1]  # q_scale_k or None
         Qx = process_cov(model.G, m_f, model.Q, 1.0 if q is None else q)
+        if len(u_q) > 2:  # P_{k+1|k} = F P F^T + Omega + Qx (statistical linearisation)
+            Qx = Qx + u_q[2]
         A = jnp.eye(nx, dtype=P_f.dtype) - _mm(J, F)
         P_s = _symmetrise(_mm(_mm(A, P_f), A.T) + _mm(_mm(J, Qx + Ps_next), Jt))
     m_s = m_f + _mm(J, ms_next - m_pn)
     return (m_s, P_s), (m_s, P_s, Jt)
 
 
-def _backward(model, fr, Fs, us, q_scale):
+def _backward(model, fr, Fs, us, q_scale, Omegas=None):
     """The backward scan for ``k = N-2 .. 0`` from ``(m_{N-1|N-1}, P_{N-1|N-1})``, reading the
     forward results by index (no sliced copies of them): ``(m^s (N, nx), P^s (N, nx, nx),
-    J^T (N-1, nx, nx))``."""
+    J^T (N-1, nx, nx))``.  ``Fs`` may be statistical linearisations of ``f`` (the sigma-point
+    smoother), with their error covariances ``Omegas (N, nx, nx)`` (needed in lower precision
+    only)."""
     N = fr.filtered_means.shape[0]
     last = (fr.filtered_means[-1], fr.filtered_covs[-1])
 
@@ -84,7 +88,7 @@ def _backward(model, fr, Fs, us, q_scale):
             Fs[k],
             None if us is None else us[k],
             None if q_scale is None else q_scale[k],
-        )
+        ) + (() if Omegas is None else (Omegas[k],))
         return _rts_step(model, carry, inputs)
 
     _, (ms, Ps, Jts) = jax.lax.scan(step, last, jnp.arange(N - 1), reverse=True)
@@ -97,10 +101,15 @@ def _backward(model, fr, Fs, us, q_scale):
 def _eks_jit(model, ys, us, q_scale, Rs) -> SmootherResult:
     model = model.astype(working_dtype(model))
     fr, Fs = _forward(model, ys, us, q_scale, Rs, keep_F=True)
+    return _smooth(model, fr, Fs, us, q_scale)
+
+
+def _smooth(model, fr, Fs, us, q_scale, Omegas=None) -> SmootherResult:
+    """The backward pass (:func:`_backward`) and the result, from the forward pass."""
     # One kernel on CPU, as the forward scan (_xla.one_kernel).  The cross-covariances
     # P^s_{k+1} J_k^T are one batched product afterwards: a matrix product inside the kernel
     # costs more than the batched library call.
-    ms, Ps, Jts = one_kernel(lambda *a: _backward(model, *a))(fr, Fs, us, q_scale)
+    ms, Ps, Jts = one_kernel(lambda *a: _backward(model, *a))(fr, Fs, us, q_scale, Omegas)
     cross = bl.mm(Ps[1:], Jts)
     return SmootherResult(ms, Ps, cross, fr.log_likelihood, fr)
 
