@@ -522,3 +522,39 @@ def test_the_ukf_scan_runs_as_one_kernel_on_cpu():
         assert events < N // 2, f"{events} thunks executed over {N} steps"
     else:
         assert events >= N, f"{events} thunks executed over {N} steps"
+
+
+def test_the_unscented_criterion_is_alpha2_kappa_plus_beta_n_nonnegative():
+    # The closed form of the weight criterion for the unscented rule (SigmaPointRule's
+    # docstring), checked against the eigenvalue test the library runs, away from equality.
+    from jaxfusion.filters._sigma_rules import _unit_points
+
+    seen = set()
+    for n, alpha, beta, kappa in itertools.product(
+        (1, 2, 4, 8), (0.1, 0.5, 1.0, 1.7), (0.0, 0.5, 2.0), (-0.9, -0.3, 0.0, 0.5, 3.0)
+    ):
+        kappa = kappa * n if kappa < 0 else kappa
+        crit = alpha**2 * kappa + beta * n
+        if abs(crit) < 1e-6:
+            continue
+        try:
+            _unit_points(Unscented(alpha, beta, kappa), n)
+            valid = True
+        except ValueError as e:
+            assert "kappa" in str(e)
+            valid = False
+        assert valid == (crit > 0), (n, alpha, beta, kappa)
+        seen.add(valid)
+    assert seen == {True, False}
+
+
+def test_square_root_form_with_a_negative_central_weight_and_a_small_alpha():
+    ys, us = _pendulum_data()
+    model = _pendulum()
+    for rule in (Unscented(alpha=0.5, beta=0.5, kappa=1.0), Unscented(alpha=1e-2, beta=2.0)):
+        xi, wm, wc = rule.unit_points(2)
+        assert wc[0] < 0
+        std = jf.sigma_point_smoother(model, ys, us, rule)
+        sq = jf.sigma_point_smoother(model, ys, us, rule, square_root=True)
+        for a, b in zip(jax.tree_util.tree_leaves(sq), jax.tree_util.tree_leaves(std), strict=True):
+            _close(a, b, 1e-8)

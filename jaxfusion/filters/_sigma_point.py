@@ -125,15 +125,28 @@ def _step(points, model, state: EKFState, inputs, keep_F: bool = False):
 # ---------------------------------------------------------------------------------------
 # The step (square-root form)
 # ---------------------------------------------------------------------------------------
-def _weight_factor(points):
-    """``B (p, r)`` with ``B B^T = M`` (the rule's weight matrix, :mod:`._sigma_rules`), from
-    its eigendecomposition: NumPy, once per rule."""
+def _weight_factor(points) -> np.ndarray:
+    """A factor of the rule's weighted outer products for centred points, NumPy, once per
+    rule: ``sum_i wc_i d_i d_i^T = (d^T W)(d^T W)^T`` for ``d_i = Z_i - sum_j wm_j Z_j``.
+
+    Nonnegative weights: ``W = sqrt(wc)`` (a vector, applied elementwise).  Otherwise the
+    matrix ``W = U V sqrt(Lambda)`` with ``U`` an orthonormal basis of ``wm^perp`` (where the
+    centred points' weights live, see :class:`~._sigma_rules.SigmaPointRule`) and
+    ``U^T diag(wc) U = V Lambda V^T``, positive semidefinite by the rule's check; formed on
+    that basis, not from ``M``, which a small ``alpha`` would fill with cancelling terms."""
     _, wm, wc = points
-    D = np.eye(wm.shape[0]) - wm[None, :]
-    M = D.T @ (wc[:, None] * D)
-    lam, V = np.linalg.eigh(0.5 * (M + M.T))
-    keep = lam > 1e-12 * lam.max()
-    return V[:, keep] * np.sqrt(lam[keep])[None, :]
+    if np.all(wc >= 0):
+        return np.sqrt(wc)
+    U = np.linalg.qr(wm[:, None], mode="complete")[0][:, 1:]
+    lam, V = np.linalg.eigh((U * wc[:, None]).T @ U)
+    keep = lam > 1e-12 * np.abs(lam).max()
+    return (U @ V[:, keep]) * np.sqrt(lam[keep])[None, :]
+
+
+def _deviations(W, Z, zbar):
+    """``(Z - zbar)^T W`` ``(k, r)`` for points ``Z (p, k)`` (:func:`_weight_factor`)."""
+    d = Z - zbar[None, :]
+    return (d * W[:, None]).T if W.ndim == 1 else d.T @ W
 
 
 def _noise_factor(model, m, q_scale):
@@ -155,8 +168,10 @@ def _sqrt_update(points, B, m, L, y, h, u, R):
     r = jnp.where(observed, jnp.where(observed, y, 0) - ybar, 0)
     # Missing components as in measurement_update: rows of the y-block zeroed, S_ii = 1.
     Rm = R * (o[:, None] * o[None, :]) + jnp.diag(1 - o)
-    top = jnp.concatenate([(Y.T @ B) * o[:, None], jnp.linalg.cholesky(Rm)], axis=1)
-    bottom = jnp.concatenate([X.T @ B, jnp.zeros((nx, ny), m.dtype)], axis=1)
+    dY = _deviations(B, Y, ybar) * o[:, None]
+    top = jnp.concatenate([dY, jnp.linalg.cholesky(Rm)], axis=1)
+    dX = _deviations(B, X, _weighted_mean(wm, X))  # centred as the factor assumes (= m)
+    bottom = jnp.concatenate([dX, jnp.zeros((nx, ny), m.dtype)], axis=1)
     T = tria(jnp.concatenate([top, bottom], axis=0))
     LS, KLS, L_post = T[:ny, :ny], T[ny:, :ny], T[ny:, ny:]
     z = jax.scipy.linalg.solve_triangular(LS, r, lower=True)  # L_S^{-1} r
@@ -171,7 +186,7 @@ def _sqrt_predict(points, B, m, L, f, u, LQx):
     X = _points_from_factor(xi, m, L)
     Xp = _propagate(f, X, u)
     m_p = _weighted_mean(wm, Xp)
-    return m_p, tria(jnp.concatenate([Xp.T @ B, LQx], axis=1)), X, Xp
+    return m_p, tria(jnp.concatenate([_deviations(B, Xp, m_p), LQx], axis=1)), X, Xp
 
 
 def _sqrt_step(points, model, state: EKFState, inputs, keep_F: bool = False):
@@ -207,7 +222,10 @@ def _sqrt_smooth(model, points, fr, us, q_scale) -> tuple:
         q = None if q_scale is None else q_scale[k]
         X = _points_from_factor(points[0], m_f, L_f)
         Xp = _propagate(model.f, X, u)
-        dX, dXp = (X - m_f[None, :]).T @ B, (Xp - m_pn[None, :]).T @ B
+        # Centred on the points' own weighted means (what the factor assumes); equal to
+        # m_{k|k}, m_{k+1|k} of the forward pass up to rounding.
+        dX = _deviations(B, X, _weighted_mean(points[1], X))
+        dXp = _deviations(B, Xp, _weighted_mean(points[1], Xp))
         D = dX @ dXp.T  # Cov(x_k, x_{k+1}) = sum wc (X - m_f)(X' - m_p)^T
         # J^T = P_{k+1|k}^{-1} D^T by two triangular solves with L_{k+1|k}.
         W = jax.scipy.linalg.solve_triangular(L_pn, D.T, lower=True)
@@ -320,7 +338,17 @@ def sigma_point_filter(
     Raises:
         ValueError: naming the argument: as :func:`~jaxfusion.filters.ekf`, and for an unknown
             ``rule`` or one whose weights fail the criterion of
-            :mod:`jaxfusion.filters._sigma_rules` (``kappa`` for :class:`Unscented`).
+            :class:`~jaxfusion.filters.SigmaPointRule` (``kappa`` for
+            :class:`~jaxfusion.filters.Unscented`).
+
+    Each update and prediction is a statistical linearisation by the rule's points
+    (:func:`~jaxfusion.filters.statistical_linearisation`); the update is the EKF's masked
+    Joseph-form update of that linearisation (its error covariance added to ``R``), which is
+    the textbook :math:`P - K S K^\top`.  Process noise enters additively, as in the EKF:
+    :math:`Q_{x,k} = G(m_{k|k}) (s_k Q) G(m_{k|k})^\top` at the filtered mean, so that on a
+    linear model every rule is the Kalman filter and the filters differ from the EKF only in
+    how ``f`` and ``h`` are linearised.  Jitted internally; safe under ``jit``, ``vmap`` and
+    ``grad``; the standard form's scan compiles as one kernel on a CPU.
     """
     model, ys, us, q_scale, Rs = prepare(model, ys, us, q_scale, Rs)
     rule = _check_rule(rule, model)
@@ -337,14 +365,27 @@ def sigma_point_smoother(
     Rs: Float[Array, "N ny ny"] | None = None,
     square_root: bool = False,
 ) -> SmootherResult:
-    """Sigma-point RTS smoother (forward :func:`sigma_point_filter`, backward pass of the
-    module docstring).
+    r"""Sigma-point RTS smoother: forward :func:`sigma_point_filter`, then the unscented
+    RTS recursion with :math:`J_k = D_k P_{k+1|k}^{-1}`,
+    :math:`D_k = \sum_i w^c_i (X_i - m_{k|k})(X'_i - m_{k+1|k})^\top` (the points of
+    :math:`N(m_{k|k}, P_{k|k})` and their images under ``f``), run as the extended RTS
+    recursion of :func:`~jaxfusion.filters.eks` with the statistical linearisation of ``f``.
 
-    Args: as :func:`sigma_point_filter`, ``N >= 2``.
+    Args:
+        model: :class:`~jaxfusion.NonlinearGaussianSSM`.
+        ys: measurements ``(N, ny)``, ``N >= 2``; ``NaN`` entries are missing.
+        us: inputs ``(N, nu)`` or ``None``.
+        rule: a :class:`~jaxfusion.filters.SigmaPointRule` (default ``Unscented()``).
+        q_scale: optional ``(N,)`` nonnegative factors, ``Q_k = q_scale_k Q``.
+        Rs: optional ``(N, ny, ny)`` time-varying measurement covariances.
+        square_root: propagate Cholesky factors forward and backward.
 
     Returns:
         :class:`~jaxfusion.SmootherResult` as :func:`~jaxfusion.filters.eks`:
         ``smoothed_cross_covs[k] = Cov(x_{k+1}, x_k | all y) = P^s_{k+1} J_k^T``.
+
+    Raises:
+        ValueError: as :func:`sigma_point_filter`, and for ``N < 2``.
     """
     model, ys, us, q_scale, Rs = prepare(model, ys, us, q_scale, Rs, min_len=2)
     rule = _check_rule(rule, model)

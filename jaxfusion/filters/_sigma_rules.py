@@ -23,24 +23,7 @@ Rules (all reproduce the mean and covariance of the Gaussian exactly):
   :math:`N(0, 1)`, ``order**n`` points, exact for every monomial whose exponents are all
   at most ``2 order - 1``.
 
-Validity criterion (``ValueError``): a rule must integrate ``1``, ``x`` and ``x x^T`` exactly
-under :math:`N(0, I_n)`, and its weights must make the estimate
-:math:`\sum_i w^c_i (Z_i - \sum_j w^m_j Z_j)(\,\cdot\,)^\top` positive semidefinite for
-*every* set of values :math:`Z_i`, i.e.
-
-.. math::
-
-    M = (I - \mathbf 1 w_m^\top)^\top \operatorname{diag}(w_c) (I - \mathbf 1 w_m^\top)
-    \succeq 0 .
-
-This is what the filters need: the joint estimate of the covariance of :math:`(X, Y)` is then
-positive semidefinite whatever the model, so the statistical-linearisation error covariance
-:math:`\Omega` (its Schur complement) is too, and the updated and predicted covariances stay
-positive semidefinite.  Nonnegative covariance weights always pass.  For :class:`Unscented`
-:math:`M \succeq 0` holds exactly when :math:`w^c_0 (1 - w^m_0) + (w^m_0)^2 \ge 0`: with
-``beta = 0, alpha = 1`` that is ``kappa >= 0``, so the classic ``kappa = 3 - n`` is rejected
-for ``n > 3`` (its negative central weight gives, e.g., a negative variance estimate for
-:math:`\|x\|^2`); ``beta = 2`` or ``kappa >= 0`` are valid for every ``n``.
+Validity: see :class:`SigmaPointRule` (the criterion every rule is checked against).
 """
 
 from __future__ import annotations
@@ -73,8 +56,32 @@ _UNROLL_MAX = 12
 
 
 class SigmaPointRule(eqx.Module):
-    """Abstract base of the sigma-point rules: a rule is a small ``eqx.Module`` whose fields are
-    static Python numbers, and :meth:`unit_points` gives its points for :math:`N(0, I_n)`."""
+    r"""Abstract base of the sigma-point rules: a rule is a small ``eqx.Module`` whose fields are
+    static Python numbers, and :meth:`unit_points` gives its points for :math:`N(0, I_n)`
+    (a user's rule subclasses this and implements :meth:`unit_points`).
+
+    Validity criterion (``ValueError``): a rule must integrate ``1``, ``x`` and ``x x^T`` exactly
+    under :math:`N(0, I_n)`, and its weights must make the estimate
+    :math:`\sum_i w^c_i (Z_i - \sum_j w^m_j Z_j)(\,\cdot\,)^\top` positive semidefinite for
+    *every* set of values :math:`Z_i`, i.e.
+
+    .. math::
+
+        M = (I - \mathbf 1 w_m^\top)^\top \operatorname{diag}(w_c) (I - \mathbf 1 w_m^\top)
+        \succeq 0 .
+
+    This is what the filters need: the joint estimate of the covariance of :math:`(X, Y)` is
+    then positive semidefinite whatever the model, so the statistical-linearisation error
+    covariance :math:`\Omega` (its Schur complement) is too, and the updated and predicted
+    covariances stay positive semidefinite.  (It also gives the square-root filters a real
+    factor ``M = B B^T``, negative central weight or not.)  Nonnegative covariance weights
+    always pass.  For :class:`Unscented`
+    :math:`M \succeq 0` holds exactly when :math:`\alpha^2 \kappa + \beta n \ge 0`: with the
+    defaults ``alpha = 1, beta = 0`` that is ``kappa >= 0``, so the classic ``kappa = 3 - n``
+    is rejected for ``n > 3`` (its negative central weight gives, e.g., a negative variance
+    estimate for :math:`\|x\|^2`); ``kappa >= 0``, or ``alpha = 1, beta = 2``, are valid for
+    every ``n``.
+    """
 
     def unit_points(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(xi (p, n), wm (p,), wc (p,))``, NumPy float64: points and weights for
@@ -93,7 +100,10 @@ def _as_float(name: str, value) -> float:
 
 
 class Unscented(SigmaPointRule):
-    r"""The (scaled) unscented transform: ``2n + 1`` points (module docstring).
+    r"""The (scaled) unscented transform: ``2n + 1`` points :math:`0, \pm\sqrt{n + \lambda}\,
+    e_j`, :math:`\lambda = \alpha^2 (n + \kappa) - n`, weights
+    :math:`w^m_0 = \lambda / (n + \lambda)`, :math:`w^c_0 = w^m_0 + 1 - \alpha^2 + \beta`,
+    :math:`w^m_j = w^c_j = 1 / (2(n + \lambda))`; exact for polynomials of degree 3.
 
     Attributes:
         alpha: spread, ``> 0`` (points at :math:`\pm\alpha\sqrt{n + \kappa}` standard
@@ -181,6 +191,19 @@ def _unit_points(rule, n: int):
     return _checked_points(type(rule).__name__, rule, n)
 
 
+def _weight_form_min_eig(wm, wc) -> float:
+    """Smallest eigenvalue of ``M`` (class docstring of :class:`SigmaPointRule`) on the
+    complement of its null vector ``1``: as ``M = D^T diag(wc) D`` with ``D = I - 1 wm^T`` and
+    ``D`` mapping onto ``{z : wm^T z = 0}`` (where it is the identity), ``M >= 0`` iff
+    ``diag(wc)`` is on that hyperplane; computed there with an orthonormal basis, which
+    avoids the cancellation of the large weights of a small ``alpha`` in forming ``M``."""
+    if np.all(wc >= 0):
+        return 0.0
+    Qfull, _ = np.linalg.qr(wm[:, None], mode="complete")
+    Z = Qfull[:, 1:]  # orthonormal basis of wm^perp
+    return float(np.linalg.eigvalsh((Z * wc[:, None]).T @ Z).min())
+
+
 _CHECKED: dict = {}  # (rule, n) -> points: rules are immutable and hashable (static fields)
 
 
@@ -199,7 +222,8 @@ def _checked_points(name, rule, n):
             f"rule: {name}.unit_points({n}) must return xi (p, {n}), wm (p,), wc (p,), got "
             f"{xi.shape}, {wm.shape}, {wc.shape}"
         )
-    tol = 1e-9
+    # Rounding tolerances relative to the weights' size (a small alpha makes them large).
+    tol = 1e-9 * max(1.0, np.abs(wm).sum(), np.abs(wc).sum())
     if not (
         abs(wm.sum() - 1.0) < tol
         and np.allclose(wm @ xi, 0.0, atol=tol)
@@ -209,10 +233,8 @@ def _checked_points(name, rule, n):
             f"rule: {name} for n = {n} must reproduce N(0, I): sum(wm) = 1, sum(wm xi) = 0, "
             "sum(wc xi xi^T) = I"
         )
-    D = np.eye(p) - wm[None, :]  # I - 1 wm^T
-    M = D.T @ (wc[:, None] * D)
-    lam = np.linalg.eigvalsh(0.5 * (M + M.T)).min()
-    if lam < -tol * max(1.0, np.abs(M).max()):
+    lam = _weight_form_min_eig(wm, wc)
+    if lam < -tol:
         arg = "kappa" if isinstance(rule, Unscented) else "rule"
         raise ValueError(
             f"{arg}: the weights of {rule} for n = {n} give covariance estimates that are not "
