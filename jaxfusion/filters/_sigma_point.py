@@ -19,7 +19,7 @@ statistical linearisation by the sigma points of a rule
    :math:`P_{k+1|k} = \sum_i w^c_i (X'_i - m_{k+1|k})(\cdot)^\top + Q_{x,k}`.
 
 How the process noise enters: additively, :math:`Q_{x,k} = G(m_{k|k}) (s_k Q) G(m_{k|k})^\top`
-at the filtered mean (:func:`~jaxfusion.filters.process_cov`), exactly as in the EKF.  So the
+at the filtered mean (``_core.process_cov``), exactly as in the EKF.  So the
 two filters differ only in how ``f`` and ``h`` are linearised (on a linear model with any noise
 map both are the Kalman filter), and the noise map's own ``process_cov`` hook serves; the
 sigma-point expectation :math:`E[G(x) Q G(x)^\top]` would differ from it only through the
@@ -131,7 +131,7 @@ def _weight_factor(points) -> np.ndarray:
 
     Nonnegative weights: ``W = sqrt(wc)`` (a vector, applied elementwise).  Otherwise the
     matrix ``W = U V sqrt(Lambda)`` with ``U`` an orthonormal basis of ``wm^perp`` (where the
-    centred points' weights live, see :class:`~._sigma_rules.SigmaPointRule`) and
+    centred points' weights live, see :class:`~jaxfusion.filters.SigmaPointRule`) and
     ``U^T diag(wc) U = V Lambda V^T``, positive semidefinite by the rule's check; formed on
     that basis, not from ``M``, which a small ``alpha`` would fill with cancelling terms."""
     _, wm, wc = points
