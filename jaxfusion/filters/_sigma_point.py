@@ -67,6 +67,7 @@ from ._sigma_rules import (
     Unscented,
     _cholesky,
     _linearise,
+    _moments,
     _points_from_factor,
     _propagate,
     _unit_points,
@@ -97,12 +98,17 @@ def _update(points, m, P, y, h, u, R):
     return linear_gaussian_update(m, P, y, ybar, A, C.T, S, R + Omega)
 
 
-def _predict(points, m, P, f, u, Qx):
+def _predict(points, m, P, f, u, Qx, linearise: bool = False):
     """Sigma-point time update (module docstring, 2): ``(m_pred, P_pred, F, Omega)`` with
-    ``F, Omega`` the statistical linearisation of ``f`` (for the smoother)."""
+    ``F, Omega`` the statistical linearisation of ``f`` (for the smoother) if ``linearise``,
+    else ``None`` (not computed: XLA does not remove them from the one-kernel scan)."""
     xi, wm, wc = points
     L, entries = _cholesky(P)
-    F, _, Omega, (m_p, Sx, _) = _linearise(f, m, L, entries, xi, wm, wc, u)
+    if linearise:
+        F, _, Omega, (m_p, Sx, _) = _linearise(f, m, L, entries, xi, wm, wc, u)
+    else:
+        F = Omega = None
+        m_p, Sx, _ = _moments(f, _points_from_factor(xi, m, L), m, wm, wc, u, cross=False)
     return m_p, _symmetrise(Sx + Qx), F, Omega
 
 
@@ -111,14 +117,20 @@ def _step(points, model, state: EKFState, inputs, keep_F: bool = False):
     prediction; with ``keep_F`` also ``(F_k, Omega_k)``."""
     y, u, q_scale, R = inputs
     dtype = state.mean.dtype
-    points = tuple(jnp.asarray(a, dtype) for a in points)
+    points = (points[0], *(jnp.asarray(a, dtype) for a in points[1:]))  # xi stays NumPy
     u = jnp.zeros((0,), dtype) if u is None else u
     R = model.R if R is None else R
     m_f, P_f, ll = _update(points, state.mean, state.cov, y, model.h, u, R)
     Qx = process_cov(model.G, m_f, model.Q, 1.0 if q_scale is None else q_scale)
-    m_p, P_p, F, Omega = _predict(points, m_f, P_f, model.f, u, Qx)
-    new = EKFState(m_p, P_p, state.log_likelihood + ll, state.step + 1)
-    outs = (m_f, P_f, state.mean, state.cov)
+    m_p, P_p, F, Omega = _predict(points, m_f, P_f, model.f, u, Qx, keep_F)
+    # Cast as the EKF does: a model function may compute in a wider dtype.
+    new = EKFState(
+        m_p.astype(dtype),
+        P_p.astype(dtype),
+        state.log_likelihood + ll.astype(dtype),
+        state.step + 1,
+    )
+    outs = (m_f.astype(dtype), P_f.astype(dtype), state.mean, state.cov)
     return new, (outs + ((F, Omega),) if keep_F else outs)
 
 
@@ -195,22 +207,28 @@ def _sqrt_step(points, model, state: EKFState, inputs, keep_F: bool = False):
     y, u, q_scale, R = inputs
     dtype = state.mean.dtype
     B = jnp.asarray(_weight_factor(points), dtype)
-    points = tuple(jnp.asarray(a, dtype) for a in points)
+    points = (points[0], *(jnp.asarray(a, dtype) for a in points[1:]))
     u = jnp.zeros((0,), dtype) if u is None else u
     R = model.R if R is None else R
     m_f, L_f, ll = _sqrt_update(points, B, state.mean, state.cov, y, model.h, u, R)
     m_p, L_p, _, _ = _sqrt_predict(
         points, B, m_f, L_f, model.f, u, _noise_factor(model, m_f, q_scale)
     )
-    new = EKFState(m_p, L_p, state.log_likelihood + ll, state.step + 1)
-    return new, (m_f, L_f, state.mean, state.cov)
+    new = EKFState(
+        m_p.astype(dtype),
+        L_p.astype(dtype),
+        state.log_likelihood + ll.astype(dtype),
+        state.step + 1,
+    )
+    return new, (m_f.astype(dtype), L_f.astype(dtype), state.mean, state.cov)
 
 
 def _sqrt_smooth(model, points, fr, us, q_scale) -> tuple:
     """Square-root unscented RTS backward pass over factors: ``(m^s, L^s, J^T)``, with
     ``L^s_k = tria([(X - m_f)^T B - J (X' - m_p)^T B, J G sqrt(sQ), J L^s_{k+1}])``."""
-    B = jnp.asarray(_weight_factor(points), fr.filtered_means.dtype)
-    points = tuple(jnp.asarray(a, fr.filtered_means.dtype) for a in points)
+    dtype = fr.filtered_means.dtype
+    B = jnp.asarray(_weight_factor(points), dtype)
+    points = (points[0], *(jnp.asarray(a, dtype) for a in points[1:]))
     N = fr.filtered_means.shape[0]
     last = (fr.filtered_means[-1], fr.filtered_covs[-1])
 

@@ -265,7 +265,20 @@ def _cholesky(P):
 
 
 def _points_from_factor(xi, m, L):
-    """``X = m + xi L^T`` ``(p, n)``, elementwise (the unit points are constants)."""
+    """``X = m + xi L^T`` ``(p, n)`` for constant unit points ``xi`` (NumPy).
+
+    Points on the axes (each row of ``xi`` zero or a multiple of a unit vector, as for the
+    unscented and cubature rules) are ``m + c L[:, j]``: one scaled column each, not a product
+    whose terms are mostly zero.  Other rules: elementwise, as a sum of outer products."""
+    xi = np.asarray(xi)
+    nonzero = xi != 0
+    if np.all(nonzero.sum(axis=1) <= 1):
+        j = np.argmax(nonzero, axis=1)
+        c = xi[np.arange(xi.shape[0]), j]
+        cols = [L[:, jj] for jj in range(xi.shape[1])]
+        # float(ci): a Python scalar is weakly typed, so float32 points stay float32.
+        rows = [m if ci == 0 else m + float(ci) * cols[ji] for ji, ci in zip(j, c, strict=True)]
+        return jnp.stack(rows)
     return m[None, :] + columns_times_rows(jnp.asarray(xi, m.dtype), L.T)
 
 
@@ -300,12 +313,14 @@ def _propagate(fn, X, u):
     return jax.vmap(lambda x: jnp.asarray(fn(x, u)))(X)
 
 
-def _moments(fn, X, m, wm, wc, u):
-    """``(ybar, S_y, C)`` of the module docstring for the points ``X`` of ``N(m, P)``."""
+def _moments(fn, X, m, wm, wc, u, cross: bool = True):
+    """``(ybar, S_y, C)`` of the module docstring for the points ``X`` of ``N(m, P)``
+    (``C`` is ``None`` unless ``cross``)."""
     Y = _propagate(fn, X, u)
     ybar = _weighted_mean(wm, Y)
     dY = Y - ybar[None, :]
-    return ybar, _weighted_outer(wc, dY, dY), _weighted_outer(wc, X - m[None, :], dY)
+    C = _weighted_outer(wc, X - m[None, :], dY) if cross else None
+    return ybar, _weighted_outer(wc, dY, dY), C
 
 
 def _solve_factor(L, entries, C):
