@@ -112,6 +112,7 @@ def worker_jaxfusion(data: str) -> dict:
         "sqrt_vs_standard_ukf_max_abs_mean_diff": float(
             np.abs(means["model1_ukf_sqrt"] - means["model1_ukf"]).max()
         ),
+        "float32": _float32_accuracy(jf, m1, ys, us, np.asarray(d["x"][:N]), kw),
     }
     return {
         "rows": rows,
@@ -119,6 +120,41 @@ def worker_jaxfusion(data: str) -> dict:
         "plain_filtered_means": means["plain_ukf"].tolist(),
         "machine": machine_info(),
     }
+
+
+def _float32_accuracy(jf, m1, ys, us, x_true, kw) -> dict:
+    """Each filter in float32 against itself in float64 on the record: the largest relative
+    error of a filtered variance, the smallest eigenvalue of a filtered covariance, and the
+    RMS difference of the filtered means as a fraction of float64's RMS error against the
+    true states (largest over the states)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    m32 = m1.astype(jnp.float32)
+    y32, u32 = ys.astype(jnp.float32), us.astype(jnp.float32)
+    runs = {
+        "ekf": lambda m, y, u: jf.ekf(m, y, u),
+        "ukf": lambda m, y, u: jf.ukf(m, y, u, **kw),
+        "ukf_sqrt": lambda m, y, u: jf.ukf(m, y, u, square_root=True, **kw),
+    }
+    out = {}
+    for name, run in runs.items():
+        a, b = run(m1, ys, us), run(m32, y32, u32)
+        v64 = np.diagonal(np.asarray(a.filtered_covs), axis1=1, axis2=2)
+        v32 = np.diagonal(np.asarray(b.filtered_covs, np.float64), axis1=1, axis2=2)
+        err = np.sqrt(np.mean((np.asarray(a.filtered_means) - x_true) ** 2, axis=0))
+        diff = np.sqrt(
+            np.mean(
+                (np.asarray(b.filtered_means, np.float64) - np.asarray(a.filtered_means)) ** 2,
+                axis=0,
+            )
+        )
+        out[name] = {
+            "max_rel_var_err": float(np.max(np.abs(v32 - v64) / v64)),
+            "min_eig": float(np.linalg.eigvalsh(np.asarray(b.filtered_covs, np.float64)).min()),
+            "rms_mean_diff_over_error": float(np.max(diff / err)),
+        }
+    return out
 
 
 def _run(python: str, *args: str) -> dict:
@@ -163,6 +199,11 @@ def main() -> None:
         row = {"what": what, "impl": impl, **r, "speedup_vs_dynamax_ukf": ref[key] / r[key]}
         rows.append(row)
     s = J["rows"]["model1_ukf"][key]
+    f32 = "; ".join(
+        f"{k}: {v['max_rel_var_err']:.1e} / {v['min_eig']:.1e} / "
+        f"{v['rms_mean_diff_over_error']:.1e}"
+        for k, v in J["checks"]["float32"].items()
+    )
     notes = f"""
 Per step = run time / {N} samples of SIM1 (float64), minimum CPU time over {REPEATS} runs, best
 of {ROUNDS} alternating rounds (`benchmarks/filters.py`'s method; workers pinned to one core).
@@ -170,6 +211,14 @@ Unscented parameters alpha = sqrt 3, beta = 2, kappa = 1 (dynamax's defaults) on
 jaxfusion's UKF vs dynamax's UKF on the same plain f/h and data: filtered means agree to
 {agree:.1e} (max abs).  Square-root vs standard UKF on model 1: filtered means agree to
 {J["checks"]["sqrt_vs_standard_ukf_max_abs_mean_diff"]:.1e}.
+
+float32 on this record ({N} samples; the model's dtype decides), each filter against itself
+in float64 — largest relative error of a filtered variance / smallest eigenvalue of a filtered
+covariance / RMS difference of the filtered means as a fraction of float64's RMS error against
+the true states: {f32}.  The standard sigma-point form refactorises the covariance (Cholesky)
+at every update and prediction; on this stiff model with a 2e-6 rad encoder its condition
+number is beyond float32, and its small directions, hence the points' spread along them, are
+lost; the square-root form propagates the factor itself and stays close to float64.
 
 Target (issue 25): the UKF >= {TARGET:g}x faster per step than dynamax's UKF on model 1:
 {ref[key] / s:.1f}x, {"met" if ref[key] / s >= TARGET else "not met"}.  The standard forms run
