@@ -34,6 +34,7 @@ nav:
           - benchmarks/results/tuning.md
           - benchmarks/results/tuning_all_cores.md
           - benchmarks/results/gradients.md
+          - benchmarks/results/sigma_points.md
           - benchmarks/results/montecarlo.md
   - Command line: cli.md
   - File formats: formats.md

@@ -209,16 +209,21 @@ Per step = run time / {N} samples of SIM1 (float64), minimum CPU time over {REPE
 of {ROUNDS} alternating rounds (`benchmarks/filters.py`'s method; workers pinned to one core).
 Unscented parameters alpha = sqrt 3, beta = 2, kappa = 1 (dynamax's defaults) on both sides.
 jaxfusion's UKF vs dynamax's UKF on the same plain f/h and data: filtered means agree to
-{agree:.1e} (max abs).  Square-root vs standard UKF on model 1: filtered means agree to
+{agree:.1e} (max abs over the record; `filters.md` finds the same order for the EKFs, from the
+first, ill-conditioned updates).  Square-root vs standard UKF on model 1: filtered means agree to
 {J["checks"]["sqrt_vs_standard_ukf_max_abs_mean_diff"]:.1e}.
 
 float32 on this record ({N} samples; the model's dtype decides), each filter against itself
 in float64 — largest relative error of a filtered variance / smallest eigenvalue of a filtered
 covariance / RMS difference of the filtered means as a fraction of float64's RMS error against
-the true states: {f32}.  The standard sigma-point form refactorises the covariance (Cholesky)
-at every update and prediction; on this stiff model with a 2e-6 rad encoder its condition
-number is beyond float32, and its small directions, hence the points' spread along them, are
-lost; the square-root form propagates the factor itself and stays close to float64.
+the true states: {f32}.  In float32 the sigma-point filters lose model 1's precise
+directions, and the square-root form does not recover them: what it avoids (refactorising an
+ill-conditioned covariance at every step) is not where the loss is.  Consistent with the loss
+being in the points themselves: they are ``m + c L_j``, and along the encoder's directions
+(standard deviation ~1e-6 rad) the offset is a few float32 ulps of the angles, so the points
+and the spring deflections ``f`` computes from them carry large relative errors; the EKF works
+with Jacobians applied to the deviations and stays close to float64.  Use float64 for the
+sigma-point filters on this model.
 
 Target (issue 25): the UKF >= {TARGET:g}x faster per step than dynamax's UKF on model 1:
 {ref[key] / s:.1f}x, {"met" if ref[key] / s >= TARGET else "not met"}.  The standard forms run

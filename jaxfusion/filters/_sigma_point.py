@@ -61,7 +61,7 @@ from . import _batched as bl
 from ._core import _LOG_2PI, _symmetrise, linear_gaussian_update, process_cov
 from ._ekf import EKFState, _forward, _init, _step_args
 from ._eks import _smooth
-from ._inputs import check_model, prepare, working_dtype
+from ._inputs import check_model, check_output_shapes, prepare, working_dtype
 from ._sigma_rules import (
     SigmaPointRule,
     Unscented,
@@ -193,15 +193,15 @@ def _sqrt_update(points, B, m, L, y, h, u, R):
 
 
 def _sqrt_predict(points, B, m, L, f, u, LQx):
-    """Square-root prediction: ``(m_pred, L_pred, X, X')``."""
+    """Square-root prediction: ``(m_pred, L_pred)``, ``L_pred = tria([X'^T B, LQx])``."""
     xi, wm, _ = points
     X = _points_from_factor(xi, m, L)
     Xp = _propagate(f, X, u)
     m_p = _weighted_mean(wm, Xp)
-    return m_p, tria(jnp.concatenate([_deviations(B, Xp, m_p), LQx], axis=1)), X, Xp
+    return m_p, tria(jnp.concatenate([_deviations(B, Xp, m_p), LQx], axis=1))
 
 
-def _sqrt_step(points, model, state: EKFState, inputs, keep_F: bool = False):
+def _sqrt_step(points, model, state: EKFState, inputs):
     """:func:`_step` in square-root form: ``state.cov`` holds the Cholesky factor; the outputs
     are factors too."""
     y, u, q_scale, R = inputs
@@ -211,9 +211,7 @@ def _sqrt_step(points, model, state: EKFState, inputs, keep_F: bool = False):
     u = jnp.zeros((0,), dtype) if u is None else u
     R = model.R if R is None else R
     m_f, L_f, ll = _sqrt_update(points, B, state.mean, state.cov, y, model.h, u, R)
-    m_p, L_p, _, _ = _sqrt_predict(
-        points, B, m_f, L_f, model.f, u, _noise_factor(model, m_f, q_scale)
-    )
+    m_p, L_p = _sqrt_predict(points, B, m_f, L_f, model.f, u, _noise_factor(model, m_f, q_scale))
     new = EKFState(
         m_p.astype(dtype),
         L_p.astype(dtype),
@@ -279,6 +277,7 @@ def _sqrt_init(model) -> EKFState:
 def _sqrt_forward(model, points, ys, us, q_scale, Rs) -> FilterResult:
     """The square-root scan; the result holds factors in place of covariances."""
     N = ys.shape[0]
+    check_output_shapes(model, model.m0, jnp.zeros((0,), model.m0.dtype) if us is None else us[0])
     step = jax.checkpoint(partial(_sqrt_step, points, model), prevent_cse=False)
     final, outs = jax.lax.scan(step, _sqrt_init(model), (ys, us, q_scale, Rs), length=N)
     return FilterResult(*outs, final.log_likelihood)
@@ -290,7 +289,7 @@ def _with_covs(fr: FilterResult) -> FilterResult:
     )
 
 
-@partial(eqx.filter_jit)
+@eqx.filter_jit
 def _filter_jit(model, rule, ys, us, q_scale, Rs, square_root) -> FilterResult:
     model = model.astype(working_dtype(model))
     points = _unit_points(rule, model.nx)
@@ -299,7 +298,7 @@ def _filter_jit(model, rule, ys, us, q_scale, Rs, square_root) -> FilterResult:
     return _forward(model, ys, us, q_scale, Rs, step_fn=partial(_step, points))
 
 
-@partial(eqx.filter_jit)
+@eqx.filter_jit
 def _smoother_jit(model, rule, ys, us, q_scale, Rs, square_root) -> SmootherResult:
     model = model.astype(working_dtype(model))
     points = _unit_points(rule, model.nx)
@@ -346,8 +345,11 @@ def sigma_point_filter(
             :class:`~jaxfusion.filters.SigmaPointRule`.
         q_scale: optional ``(N,)`` nonnegative factors, ``Q_k = q_scale_k Q``.
         Rs: optional ``(N, ny, ny)`` time-varying measurement covariances (replace ``R``).
-        square_root: propagate Cholesky factors (module docstring); the result holds
-            covariances either way.  Needs ``Q`` positive definite.
+        square_root: propagate Cholesky factors (``tria`` of the weighted deviations of the
+            points, never refactorising a covariance); the result holds covariances either
+            way.  Needs ``Q`` positive definite.  It does not make float32 safe where the
+            points' offsets are near the state's rounding level (model 1's encoder
+            directions): see ``benchmarks/results/sigma_points.md``.
 
     Returns:
         :class:`~jaxfusion.FilterResult`, as :func:`~jaxfusion.filters.ekf`; the
