@@ -32,6 +32,8 @@ from ._ekf import ekf_init as ekf_init
 from ._ekf import ekf_online as ekf_online
 from ._ekf import ekf_step as ekf_step
 from ._eks import eks as eks
+from ._iterated import iekf as iekf
+from ._iterated import ieks as ieks
 from ._linear_observer import LinearObserver as LinearObserver
 from ._linear_observer import ObserverState as ObserverState
 from ._linear_observer import OnlineObserver as OnlineObserver

@@ -59,13 +59,21 @@ class EKFState(NamedTuple):
 # ---------------------------------------------------------------------------------------
 # The step
 # ---------------------------------------------------------------------------------------
-def _step(model: NonlinearGaussianSSM, state: EKFState, inputs, keep_F: bool = False):
+def _step(
+    model: NonlinearGaussianSSM,
+    state: EKFState,
+    inputs,
+    keep_F: bool = False,
+    update=measurement_update,
+):
     """One EKF step: update the prior of ``x_k`` with ``y_k``, then predict ``x_{k+1}``.
 
     Args:
         model: the model, its arrays already in the working dtype.
         state: :class:`EKFState` holding the prior of ``x_k``.
         inputs: ``(y_k (ny,), u_k (nu,) | None, q_scale_k () | None, R_k (ny, ny) | None)``.
+        update: the measurement update, with the signature of
+            :func:`~jaxfusion.filters.measurement_update` (the iterated EKF passes its own).
 
     Returns:
         ``(new_state, (m_{k|k}, P_{k|k}, m_{k|k-1}, P_{k|k-1}))``, and ``F_k = df/dx`` at
@@ -78,7 +86,7 @@ def _step(model: NonlinearGaussianSSM, state: EKFState, inputs, keep_F: bool = F
     R = model.R if R is None else R
     # P_f is symmetrised for the output only: the prediction symmetrises F P_f F^T + Qx, which
     # is the same as symmetrising P_f first (see measurement_update's ``symmetrise``).
-    m_f, P_f, ll = measurement_update(state.mean, state.cov, y, model.h, u, R, symmetrise=False)
+    m_f, P_f, ll = update(state.mean, state.cov, y, model.h, u, R, symmetrise=False)
     Qx = process_cov(model.G, m_f, model.Q, 1.0 if q_scale is None else q_scale)  # G Q G^T at m_f
     m_p, P_p, F = predict(m_f, P_f, model.f, u, Qx)
     P_f = _symmetrise(P_f)
@@ -97,16 +105,16 @@ def _init(model: NonlinearGaussianSSM) -> EKFState:
     return EKFState(model.m0, model.P0, jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
 
 
-def _forward(model, ys, us, q_scale, Rs, keep_F: bool = False):
+def _forward(model, ys, us, q_scale, Rs, keep_F: bool = False, update=measurement_update):
     """Run the EKF scan (traced): the :class:`FilterResult`, and with ``keep_F`` also the
-    Jacobians ``F_k (N, nx, nx)`` of the predictions."""
+    Jacobians ``F_k (N, nx, nx)`` of the predictions; ``update`` as in :func:`_step`."""
     model = model.astype(working_dtype(model))
     N = ys.shape[0]
     u0 = jnp.zeros((0,), model.m0.dtype) if us is None else us[0]
     check_output_shapes(model, model.m0, u0)
 
     def step(state, inputs):
-        return _step(model, state, inputs, keep_F)
+        return _step(model, state, inputs, keep_F, update)
 
     # One kernel on CPU (_xla.one_kernel): the step's ~60 small operations would otherwise
     # each be dispatched separately by XLA:CPU's runtime, which costs more than they compute.

@@ -93,8 +93,8 @@ def _backward(model, fr, Fs, us, q_scale):
     return ms, Ps, Jts
 
 
-@eqx.filter_jit
-def _eks_jit(model, ys, us, q_scale, Rs) -> SmootherResult:
+def _smooth(model, ys, us, q_scale, Rs) -> SmootherResult:
+    """The extended RTS smoother, traced (also each pass of the iterated smoothers)."""
     model = model.astype(working_dtype(model))
     fr, Fs = _forward(model, ys, us, q_scale, Rs, keep_F=True)
     # One kernel on CPU, as the forward scan (_xla.one_kernel).  The cross-covariances
@@ -103,6 +103,9 @@ def _eks_jit(model, ys, us, q_scale, Rs) -> SmootherResult:
     ms, Ps, Jts = one_kernel(lambda *a: _backward(model, *a))(fr, Fs, us, q_scale)
     cross = bl.mm(Ps[1:], Jts)
     return SmootherResult(ms, Ps, cross, fr.log_likelihood, fr)
+
+
+_eks_jit = eqx.filter_jit(_smooth)
 
 
 def eks(
