@@ -21,6 +21,8 @@ from . import tuning as tuning
 from ._monte_carlo import monte_carlo as monte_carlo
 from .filters import ekf as ekf
 from .filters import eks as eks
+from .filters import iekf as iekf
+from .filters import ieks as ieks
 from .filters import particle_filter as particle_filter
 from .ssm import FilterResult as FilterResult
 from .ssm import NonlinearGaussianSSM as NonlinearGaussianSSM

@@ -71,8 +71,8 @@ from .._checks import as_array, check_count, check_finite, check_positive
 from .._types import Array, Float
 from ..ssm import FilterResult, NonlinearGaussianSSM, SmootherResult
 from ._core import _mm, measurement_update, value_and_jacobian
-from ._ekf import _forward
-from ._eks import _smooth
+from ._ekf import _ekf_jit, _forward
+from ._eks import _eks_jit, _smooth
 from ._inputs import prepare, working_dtype
 
 __all__ = ["iekf", "ieks"]
@@ -103,12 +103,13 @@ def _neumann(matvec, b):
     return jax.lax.while_loop(cond, body, (0, -b, jnp.asarray(jnp.inf, b.dtype)))[1]
 
 
-def _fixed_point(T, T_iterate, x0, num_iter: int):
-    """``num_iter`` applications of ``T_iterate`` from ``x0``, differentiated as the fixed point
-    ``x = T(x)`` (``T_iterate`` must have the same fixed points, e.g. a damped ``T``)."""
+def _fixed_point(T, T_iterate, x0, iters):
+    """``iters`` (an integer, may be traced) applications of ``T_iterate`` from ``x0``,
+    differentiated as the fixed point ``x = T(x)`` (``T_iterate`` must have the same fixed
+    points, e.g. a damped ``T``)."""
 
     def solve(_, x):
-        return jax.lax.fori_loop(0, num_iter, lambda i, x: T_iterate(x), x)
+        return jax.lax.fori_loop(0, iters, lambda i, x: T_iterate(x), x)
 
     def tangent_solve(g, b):
         return jax.lax.custom_linear_solve(g, b, _neumann, _neumann)
@@ -184,27 +185,21 @@ def _linearised_pass(model, ys, us, q_scale, Rs, xbar, damping=None) -> Smoother
 # ---------------------------------------------------------------------------------------
 # Iterated EKF
 # ---------------------------------------------------------------------------------------
-def iterated_update(m, P, y, h, u, R, *, num_iter: int, symmetrise: bool = True):
+def iterated_update(m, P, y, h, u, R, *, iters, symmetrise: bool = True):
     """The iterated EKF update (module docstring): :func:`measurement_update` of ``N(m, P)``
-    with ``h``'s tangent at ``x_{n-1}``, the ``num_iter - 1``-th Gauss–Newton iterate from
-    ``m`` (a fixed point, differentiated as such); ``num_iter = 1`` is the EKF update."""
-    if num_iter == 1:
-        return measurement_update(m, P, y, h, u, R, symmetrise=symmetrise)
+    with ``h``'s tangent at ``x_iters``, the ``iters``-th Gauss–Newton iterate from ``m`` (a
+    fixed point, differentiated as such; ``iters`` may be traced)."""
 
     def U(x):
         return measurement_update(m, P, y, _tangent(h, x, u), u, R)[0]
 
-    x = _fixed_point(U, U, m, num_iter - 1)
+    x = _fixed_point(U, U, m, iters)
     return measurement_update(m, P, y, _tangent(h, x, u), u, R, symmetrise=symmetrise)
 
 
 @eqx.filter_jit
-def _iekf_jit(model, ys, us, q_scale, Rs, num_iter) -> FilterResult:
-    return _forward(model, ys, us, q_scale, Rs, update=partial(iterated_update, num_iter=num_iter))
-
-
-def _check_num_iter(num_iter) -> int:
-    return check_count("num_iter", num_iter, 1)
+def _iekf_jit(model, ys, us, q_scale, Rs, iters) -> FilterResult:
+    return _forward(model, ys, us, q_scale, Rs, update=partial(iterated_update, iters=iters))
 
 
 def iekf(
@@ -245,30 +240,27 @@ def iekf(
     (implicit-function theorem, module docstring of :mod:`jaxfusion.filters._iterated`), so
     memory does not grow with ``num_iter``; exact when the iterations have converged.
     """
-    num_iter = _check_num_iter(num_iter)
+    num_iter = check_count("num_iter", num_iter, 1)
     model, ys, us, q_scale, Rs = prepare(model, ys, us, q_scale, Rs)
-    return _iekf_jit(model, ys, us, q_scale, Rs, num_iter)
+    if num_iter == 1:
+        return _ekf_jit(model, ys, us, q_scale, Rs)
+    # the count is traced: one compilation serves every num_iter >= 2
+    return _iekf_jit(model, ys, us, q_scale, Rs, jnp.asarray(num_iter - 1, jnp.int32))
 
 
 # ---------------------------------------------------------------------------------------
 # Iterated extended smoother
 # ---------------------------------------------------------------------------------------
 @eqx.filter_jit
-def _ieks_jit(model, ys, us, q_scale, Rs, init, num_iter, damping) -> SmootherResult:
+def _ieks_jit(model, ys, us, q_scale, Rs, init, todo, damping) -> SmootherResult:
     model = model.astype(working_dtype(model))
-    if init is None:
-        first = _smooth(model, ys, us, q_scale, Rs)  # pass 1: the EKS
-        if num_iter == 1:
-            return first
-        x0, todo = first.smoothed_means, num_iter - 2
-    else:
-        x0, todo = init.astype(model.m0.dtype), num_iter - 1
+    x0 = _smooth(model, ys, us, q_scale, Rs).smoothed_means if init is None else init
 
     def T(x, damping=None):
         return _linearised_pass(model, ys, us, q_scale, Rs, x, damping).smoothed_means
 
     T_iterate = T if damping is None else partial(T, damping=damping)
-    x = _fixed_point(T, T_iterate, x0, todo)
+    x = _fixed_point(T, T_iterate, x0.astype(model.m0.dtype), todo)
     return _linearised_pass(model, ys, us, q_scale, Rs, x)
 
 
@@ -325,10 +317,16 @@ def ieks(
     data) are those of the fixed point, by the implicit-function theorem: memory does not grow
     with ``num_iter``; exact when the iterations have converged.
     """
-    num_iter = _check_num_iter(num_iter)
+    num_iter = check_count("num_iter", num_iter, 1)
     damping = _check_damping(damping)
     model, ys, us, q_scale, Rs = prepare(model, ys, us, q_scale, Rs, min_len=2)
     if init is not None:
         init = as_array("init", init, shape=(ys.shape[0], model.nx))
         check_finite("init", init)
-    return _ieks_jit(model, ys, us, q_scale, Rs, init, num_iter, damping)
+    elif num_iter == 1:
+        return _eks_jit(model, ys, us, q_scale, Rs)
+    # Passes after the first and the damping are traced: one compilation serves them all.
+    todo = num_iter - (1 if init is None else 0) - 1
+    dtype = working_dtype(model)
+    damping = None if damping is None else jnp.asarray(damping, dtype)
+    return _ieks_jit(model, ys, us, q_scale, Rs, init, jnp.asarray(todo, jnp.int32), damping)
