@@ -71,8 +71,8 @@ from .._checks import as_array, check_count, check_finite, check_positive
 from .._types import Array, Float
 from ..ssm import FilterResult, NonlinearGaussianSSM, SmootherResult
 from ._core import _mm, measurement_update, value_and_jacobian
-from ._ekf import _ekf_jit, _forward
-from ._eks import _eks_jit, _smooth
+from ._ekf import _ekf_jit, _forward, _step
+from ._eks import _eks_jit, _eks_traced
 from ._inputs import prepare, working_dtype
 
 __all__ = ["iekf", "ieks"]
@@ -179,7 +179,7 @@ def _linearised_pass(model, ys, us, q_scale, Rs, xbar, damping=None) -> Smoother
         lin = eqx.tree_at(lambda m: m.R, lin, jsl.block_diag(model.R, eye))
         if Rs is not None:
             Rs = jax.vmap(lambda R: jsl.block_diag(R, eye))(Rs)
-    return _smooth(lin, ys, ux, q_scale, Rs)
+    return _eks_traced(lin, ys, ux, q_scale, Rs)
 
 
 # ---------------------------------------------------------------------------------------
@@ -199,7 +199,8 @@ def iterated_update(m, P, y, h, u, R, *, iters, symmetrise: bool = True):
 
 @eqx.filter_jit
 def _iekf_jit(model, ys, us, q_scale, Rs, iters) -> FilterResult:
-    return _forward(model, ys, us, q_scale, Rs, update=partial(iterated_update, iters=iters))
+    step = partial(_step, update=partial(iterated_update, iters=iters))
+    return _forward(model, ys, us, q_scale, Rs, step_fn=step)
 
 
 def iekf(
@@ -254,7 +255,7 @@ def iekf(
 @eqx.filter_jit
 def _ieks_jit(model, ys, us, q_scale, Rs, init, todo, damping) -> SmootherResult:
     model = model.astype(working_dtype(model))
-    x0 = _smooth(model, ys, us, q_scale, Rs).smoothed_means if init is None else init
+    x0 = _eks_traced(model, ys, us, q_scale, Rs).smoothed_means if init is None else init
 
     def T(x, damping=None):
         return _linearised_pass(model, ys, us, q_scale, Rs, x, damping).smoothed_means
