@@ -24,6 +24,7 @@ from .filters import ekf as ekf
 from .filters import eks as eks
 from .filters import iekf as iekf
 from .filters import ieks as ieks
+from .filters import ipls as ipls
 from .filters import particle_filter as particle_filter
 from .filters import sigma_point_filter as sigma_point_filter
 from .filters import sigma_point_smoother as sigma_point_smoother

@@ -37,6 +37,7 @@ from ._ekf import ekf_init as ekf_init
 from ._ekf import ekf_online as ekf_online
 from ._ekf import ekf_step as ekf_step
 from ._eks import eks as eks
+from ._ipls import ipls as ipls
 from ._iterated import iekf as iekf
 from ._iterated import ieks as ieks
 from ._linear_observer import LinearObserver as LinearObserver

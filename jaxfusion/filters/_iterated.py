@@ -86,9 +86,15 @@ _NEUMANN_MAX = 100
 # ---------------------------------------------------------------------------------------
 def _neumann(matvec, b):
     """Solve ``matvec(w) = b`` for ``matvec(w) = J w - w`` (or its transpose), ``J`` a
-    contraction: ``w <- J w - b = matvec(w) + w - b`` from ``w = -b``, until the largest change
-    is below ``100 eps`` of the largest entry or after :data:`_NEUMANN_MAX` terms."""
-    tol = 100 * jnp.finfo(b.dtype).eps
+    contraction, ``w`` and ``b`` pytrees of arrays: ``w <- J w - b = matvec(w) + w - b`` from
+    ``w = -b``, until the largest change is below ``100 eps`` of the largest entry or after
+    :data:`_NEUMANN_MAX` terms."""
+    leaves = jax.tree_util.tree_leaves(b)
+    dtype = jnp.result_type(*leaves)
+    tol = 100 * jnp.finfo(dtype).eps
+
+    def largest(tree):
+        return jnp.max(jnp.stack([jnp.max(jnp.abs(a)) for a in jax.tree_util.tree_leaves(tree)]))
 
     def cond(c):
         i, _, change = c
@@ -96,11 +102,12 @@ def _neumann(matvec, b):
 
     def body(c):
         i, w, _ = c
-        w_new = matvec(w) + w - b
-        scale = jnp.maximum(jnp.max(jnp.abs(w_new)), jnp.finfo(b.dtype).tiny)
-        return i + 1, w_new, jnp.max(jnp.abs(w_new - w)) / scale
+        w_new = jax.tree_util.tree_map(lambda a, w, b: a + w - b, matvec(w), w, b)
+        diff = jax.tree_util.tree_map(jnp.subtract, w_new, w)
+        return i + 1, w_new, largest(diff) / jnp.maximum(largest(w_new), jnp.finfo(dtype).tiny)
 
-    return jax.lax.while_loop(cond, body, (0, -b, jnp.asarray(jnp.inf, b.dtype)))[1]
+    w0 = jax.tree_util.tree_map(jnp.negative, b)
+    return jax.lax.while_loop(cond, body, (0, w0, jnp.asarray(jnp.inf, dtype)))[1]
 
 
 def _fixed_point(T, T_iterate, x0, iters):
@@ -114,7 +121,10 @@ def _fixed_point(T, T_iterate, x0, iters):
     def tangent_solve(g, b):
         return jax.lax.custom_linear_solve(g, b, _neumann, _neumann)
 
-    return jax.lax.custom_root(lambda x: T(x) - x, jax.lax.stop_gradient(x0), solve, tangent_solve)
+    def residual(x):
+        return jax.tree_util.tree_map(jnp.subtract, T(x), x)
+
+    return jax.lax.custom_root(residual, jax.lax.stop_gradient(x0), solve, tangent_solve)
 
 
 # ---------------------------------------------------------------------------------------
