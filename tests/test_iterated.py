@@ -1,7 +1,7 @@
-"""Iterated EKF and extended smoother: the Kalman filter / RTS smoother on a linear model
-(a NumPy implementation written here), the EKF/EKS for one iteration, stationary points of
-the MAP cost on a nonlinear model, derivatives of the fixed point against central finite
-differences (float64, see conftest)."""
+"""Iterated EKF, extended smoother and IPLS: on a linear model the Kalman filter and RTS
+smoother (a NumPy implementation written here); the EKF/EKS/UKS for one iteration; a NumPy
+posterior linearisation; stationary points of the MAP cost on a nonlinear model; derivatives of
+the fixed point against central finite differences (float64, see conftest)."""
 
 import re
 
@@ -19,29 +19,51 @@ DT = 0.05
 # ---------------------------------------------------------------------------------------
 # Independent references
 # ---------------------------------------------------------------------------------------
-def numpy_kf_rts(F, H, Q, R, m0, P0, ys):
-    """Kalman filter (NaN components dropped) and RTS smoother from the textbook equations."""
+def numpy_kf_rts(F, H, Q, R, m0, P0, ys, b=None, d=None):
+    """Kalman filter (NaN components dropped) and RTS smoother from the textbook equations, for
+    x' = F_k x + b_k + N(0, Q_k), y = H_k x + d_k + N(0, R_k) (each a matrix or a list over k)."""
     N = len(ys)
+    at = lambda A, k: A[k] if isinstance(A, list) else A  # noqa: E731
+    b = [np.zeros(len(m0))] * N if b is None else b
+    d = [np.zeros(ys.shape[1])] * N if d is None else d
     m, P, ll = m0.copy(), P0.copy(), 0.0
     mf, Pf, mp, Pp = [], [], [], []
-    for y in ys:
+    for k, y in enumerate(ys):
         mp.append(m), Pp.append(P)
         o = ~np.isnan(y)
         if o.any():
-            Ho, Ro = H[o], R[np.ix_(o, o)]
+            Ho, Ro = at(H, k)[o], at(R, k)[np.ix_(o, o)]
             S = Ho @ P @ Ho.T + Ro
             K = P @ Ho.T @ np.linalg.inv(S)
-            r = y[o] - Ho @ m
+            r = y[o] - Ho @ m - d[k][o]
             ll += -0.5 * (r @ np.linalg.solve(S, r) + np.linalg.slogdet(2 * np.pi * S)[1])
             m, P = m + K @ r, P - K @ S @ K.T
         mf.append(m), Pf.append(P)
-        m, P = F @ m, F @ P @ F.T + Q
+        m, P = at(F, k) @ m + b[k], at(F, k) @ P @ at(F, k).T + at(Q, k)
     ms, Ps = [mf[-1]], [Pf[-1]]
     for k in range(N - 2, -1, -1):
-        J = Pf[k] @ F.T @ np.linalg.inv(Pp[k + 1])
+        J = Pf[k] @ at(F, k).T @ np.linalg.inv(Pp[k + 1])
         ms.insert(0, mf[k] + J @ (ms[0] - mp[k + 1]))
         Ps.insert(0, Pf[k] + J @ (Ps[0] - Pp[k + 1]) @ J.T)
     return tuple(map(np.array, (mf, Pf, mp, Pp, ms, Ps))) + (ll,)
+
+
+def numpy_unscented_slr(fn, m, P):
+    """Statistical linear regression of fn under N(m, P) by the unscented points (alpha = 1,
+    beta = 0, kappa = 3 - n): (A, b, Omega)."""
+    n = len(m)
+    lam = 3.0 - n  # alpha^2 (n + kappa) - n
+    L = np.linalg.cholesky(P)
+    X = [m] + [m + np.sqrt(n + lam) * L[:, i] for i in range(n)]
+    X += [m - np.sqrt(n + lam) * L[:, i] for i in range(n)]
+    w = np.array([lam / (n + lam)] + [1 / (2 * (n + lam))] * (2 * n))
+    Y = np.array([np.asarray(fn(x, None)) for x in X])
+    X = np.array(X)
+    ybar = w @ Y
+    C = (w[:, None] * (X - m)).T @ (Y - ybar)
+    Sy = (w[:, None] * (Y - ybar)).T @ (Y - ybar)
+    A = np.linalg.solve(P, C).T
+    return A, ybar - A @ m, Sy - A @ P @ A.T
 
 
 class Pendulum(eqx.Module):
@@ -106,6 +128,10 @@ def test_linear_model_iekf_and_ieks_equal_kalman_filter_and_rts_smoother():
     _close(sr.smoothed_covs, Ps)
     _close(sr.log_likelihood, ll)
     _close(sr.smoothed_cross_covs, jf.eks(model, ys).smoothed_cross_covs)
+    sr = jf.ipls(model, ys, rule=jf.filters.Cubature(), num_iter=2)
+    _close(sr.smoothed_means, ms)
+    _close(sr.smoothed_covs, Ps)
+    _close(sr.log_likelihood, ll)
 
 
 # ---------------------------------------------------------------------------------------
@@ -124,6 +150,35 @@ def test_one_iteration_is_the_ekf_and_the_eks(pend):
     sr, eks = jf.ieks(model, ys, num_iter=1), jf.eks(model, ys)
     for a, b in zip(jax.tree_util.tree_leaves(sr), jax.tree_util.tree_leaves(eks), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_ipls_pass_equals_a_numpy_posterior_linearisation(pend):
+    model, ys, _ = pend
+    first = jf.uks(model, ys)
+    for a, b in zip(
+        jax.tree_util.tree_leaves(jf.ipls(model, ys, num_iter=1)),
+        jax.tree_util.tree_leaves(first),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(a, b)
+    # pass 2 by hand: unscented linearisations around the unscented smoother's posteriors
+    post = list(zip(np.asarray(first.smoothed_means), np.asarray(first.smoothed_covs), strict=True))
+    lf = [numpy_unscented_slr(model.f, m, P) for m, P in post]
+    lh = [numpy_unscented_slr(model.h, m, P) for m, P in post]
+    Q, R = np.asarray(model.Q), np.asarray(model.R)
+    ref = numpy_kf_rts(
+        [A for A, _, _ in lf], [C for C, _, _ in lh], [Q + Om for *_, Om in lf],
+        [R + Om for *_, Om in lh], np.asarray(model.m0), np.asarray(model.P0), ys,
+        b=[b for _, b, _ in lf], d=[d for _, d, _ in lh],
+    )  # fmt: skip
+    sr = jf.ipls(model, ys, num_iter=2)
+    _close(sr.smoothed_means, ref[4])
+    _close(sr.smoothed_covs, ref[5])
+    _close(sr.log_likelihood, ref[6])
+    _close(sr.filter.filtered_means, ref[0])
+    # the passes converge: a fixed point
+    fixed = jf.ipls(model, ys, num_iter=40)
+    _close(fixed.smoothed_means, jf.ipls(model, ys, num_iter=41).smoothed_means, 1e-9)
 
 
 def test_ieks_fixed_point_is_a_stationary_point_of_the_map_cost(pend):
@@ -185,15 +240,21 @@ def test_fixed_point_gradients_equal_central_finite_differences(pend):
     def filtered(theta):
         return jnp.sum(jf.iekf(build(theta), ys, num_iter=60).filtered_means)
 
+    def posterior(theta):
+        sr = jf.ipls(build(theta), ys, num_iter=20)
+        return jnp.sum(sr.smoothed_means) + jnp.sum(jnp.diagonal(sr.smoothed_covs, 0, 1, 2))
+
     theta = jnp.array([0.1, 9.81])
+    # float64 central differences (step 1e-6 theta_i) of converged fixed points; the IPLS's
+    # has the sigma-point covariances in it and converges more slowly
+    tol = {smoothed: 1e-6, filtered: 1e-6, posterior: 1e-5}
     grads = {}
-    for fn in (smoothed, filtered):
+    for fn in (smoothed, filtered, posterior):
         g = grads[fn] = jax.jit(jax.grad(fn))(theta)
         for i in range(2):
-            # 1e-6: float64 central differences (step 1e-6 theta_i) of a converged fixed point
             e = jnp.zeros(2).at[i].set(1e-6 * theta[i])
             fd = (fn(theta + e) - fn(theta - e)) / (2 * e[i])
-            assert abs(g[i] - fd) <= 1e-6 * abs(fd), (fn.__name__, i, g, fd)
+            assert abs(g[i] - fd) <= tol[fn] * abs(fd), (fn.__name__, i, g, fd)
     # forward mode gives the same derivative
     _, jvp = jax.jit(lambda t: jax.jvp(smoothed, (t,), (jnp.array([1.0, 0.0]),)))(theta)
     _close(jvp, grads[smoothed][0], 1e-8)
@@ -245,5 +306,6 @@ def test_bad_input_raises_naming_the_argument(pend, kw, match):
     with pytest.raises(ValueError, match=match):
         jf.ieks(model, ys, **kw)
     if "num_iter" in kw:
-        with pytest.raises(ValueError, match=match):
-            jf.iekf(model, ys, **kw)
+        for fn in (jf.iekf, jf.ipls):
+            with pytest.raises(ValueError, match=match):
+                fn(model, ys, **kw)
