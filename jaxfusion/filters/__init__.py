@@ -11,6 +11,10 @@
   :func:`sigma_point_init`, :func:`sigma_point_step` (online); the rules :class:`Unscented`,
   :class:`Cubature`, :class:`GaussHermite` (base :class:`SigmaPointRule`) and
   :func:`statistical_linearisation`, :func:`sigma_points`.
+- :func:`iekf`, :func:`ieks`, :func:`ipls`: iterated EKF (Gauss–Newton measurement updates),
+  iterated extended RTS smoother (Gauss–Newton on the trajectory, optional Levenberg–Marquardt
+  ``damping``) and iterated posterior-linearisation smoother (any rule); their derivatives are
+  those of the fixed point (implicit-function theorem, memory independent of ``num_iter``).
 - :func:`particle_filter`, :func:`pf_init`, :func:`pf_step`, :class:`ParticleFilterState`,
   :class:`ParticleFilterResult`: particle filter; proposals :class:`EKFProposal`
   (``linearise_at="particles" | "mean"``) and :class:`Bootstrap`; resampling schemes
