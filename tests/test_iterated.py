@@ -309,3 +309,19 @@ def test_bad_input_raises_naming_the_argument(pend, kw, match):
         for fn in (jf.iekf, jf.ipls):
             with pytest.raises(ValueError, match=match):
                 fn(model, ys, **kw)
+
+
+@pytest.mark.fast_path
+def test_each_pass_runs_as_one_kernel_on_cpu():
+    if jax.default_backend() != "cpu":
+        pytest.skip("the fast path is an XLA:CPU one")
+    from test_fast_path import N, _events_executed
+
+    model, _ = pendulum(N=2)
+    ys = jnp.zeros((N, 1))
+    for fn in (
+        lambda y: jf.ieks(model, y, num_iter=3).smoothed_means,
+        lambda y: jf.iekf(model, y, num_iter=3).filtered_means,
+    ):
+        events = _events_executed(jax.jit(fn), ys)
+        assert events < N // 2, f"{events} thunks executed over {N} steps"
