@@ -280,13 +280,16 @@ def test_the_derivative_program_does_not_depend_on_the_iteration_count(pend):
 # ---------------------------------------------------------------------------------------
 def test_float32_runs_finite_and_near_float64(pend):
     model, ys, sr = pend
-    m32 = model.astype(jnp.float32)
-    s32 = jf.ieks(m32, ys.astype(np.float32), num_iter=10)
-    f32 = jf.iekf(m32, ys.astype(np.float32), num_iter=10)
-    assert s32.smoothed_means.dtype == jnp.float32 and f32.filtered_means.dtype == jnp.float32
-    for a in (*s32[:4], *f32):
-        assert np.all(np.isfinite(a))
+    m32, y32 = model.astype(jnp.float32), ys.astype(np.float32)
+    s32 = jf.ieks(m32, y32, num_iter=10)
+    f32 = jf.iekf(m32, y32, num_iter=10)
+    p32 = jf.ipls(m32, y32, num_iter=3)
+    for res in (s32, f32, p32):
+        for a in jax.tree_util.tree_leaves(res):
+            assert a.dtype == jnp.float32 and np.all(np.isfinite(a))
     np.testing.assert_allclose(s32.smoothed_means, sr.smoothed_means, atol=1e-3)
+    p64 = jf.ipls(model, ys, num_iter=3).smoothed_means
+    np.testing.assert_allclose(p32.smoothed_means, p64, atol=1e-3)
 
 
 @pytest.mark.parametrize(
