@@ -132,6 +132,15 @@ def test_linear_model_iekf_and_ieks_equal_kalman_filter_and_rts_smoother():
     _close(sr.smoothed_means, ms)
     _close(sr.smoothed_covs, Ps)
     _close(sr.log_likelihood, ll)
+    # time-varying R and Q, and the damping (which cannot move the linear model's optimum)
+    q = rng.uniform(0.5, 2.0, N)
+    Rs = np.stack([np.diag(rng.uniform(0.1, 0.4, ny)) for _ in range(N)])
+    mf, Pf, mp, Pp, ms, Ps, ll = numpy_kf_rts(F, H, [qk * Q for qk in q], list(Rs), m0, P0, ys)
+    _close(jf.iekf(model, ys, num_iter=3, q_scale=q, Rs=Rs).filtered_means, mf)
+    sr = jf.ieks(model, ys, num_iter=3, damping=3.0, q_scale=q, Rs=Rs)
+    _close(sr.smoothed_means, ms)
+    _close(sr.smoothed_covs, Ps)
+    _close(sr.log_likelihood, ll)
 
 
 # ---------------------------------------------------------------------------------------

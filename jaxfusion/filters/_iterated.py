@@ -53,8 +53,10 @@ solved by its Neumann series, ``w <- (dT/dx) w + b`` (transposed in reverse mode
 iterations' contraction, until it stops changing (at most :data:`_NEUMANN_MAX` terms).  Memory
 and cost do not grow with ``num_iter``.  The derivative is that of the fixed point: exact at
 convergence, an approximation of the derivative of the returned iterate when the iterations have
-not converged.  ``jax.grad``, ``jax.jvp``, their compositions and ``vmap`` all work.  The iterated
-update of :func:`iekf` is differentiated the same way, sample by sample.
+not converged, and meaningless where they do not contract (then the series does not converge
+either: a Gauss–Newton iteration that oscillates, say; damping helps both).  ``jax.grad``,
+``jax.jvp``, their compositions and ``vmap`` all work.  The iterated update of :func:`iekf` is
+differentiated the same way, sample by sample.
 """
 
 from __future__ import annotations
