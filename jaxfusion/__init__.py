@@ -22,6 +22,9 @@ from . import tuning as tuning
 from ._monte_carlo import monte_carlo as monte_carlo
 from .filters import ekf as ekf
 from .filters import eks as eks
+from .filters import iekf as iekf
+from .filters import ieks as ieks
+from .filters import ipls as ipls
 from .filters import particle_filter as particle_filter
 from .filters import sigma_point_filter as sigma_point_filter
 from .filters import sigma_point_smoother as sigma_point_smoother

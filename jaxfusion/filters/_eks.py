@@ -97,8 +97,8 @@ def _backward(model, fr, Fs, us, q_scale, Omegas=None):
     return ms, Ps, Jts
 
 
-@eqx.filter_jit
-def _eks_jit(model, ys, us, q_scale, Rs) -> SmootherResult:
+def _eks_traced(model, ys, us, q_scale, Rs) -> SmootherResult:
+    """The extended RTS smoother, traced (also each pass of the iterated smoothers)."""
     model = model.astype(working_dtype(model))
     fr, Fs = _forward(model, ys, us, q_scale, Rs, keep_F=True)
     return _smooth(model, fr, Fs, us, q_scale)
@@ -112,6 +112,9 @@ def _smooth(model, fr, Fs, us, q_scale, Omegas=None) -> SmootherResult:
     ms, Ps, Jts = one_kernel(lambda *a: _backward(model, *a))(fr, Fs, us, q_scale, Omegas)
     cross = bl.mm(Ps[1:], Jts)
     return SmootherResult(ms, Ps, cross, fr.log_likelihood, fr)
+
+
+_eks_jit = eqx.filter_jit(_eks_traced)
 
 
 def eks(
