@@ -191,18 +191,87 @@ def solve2(M: Float[Array, "2 2"], b: Float[Array, " 2"]) -> Float[Array, " 2"]:
     return jnp.stack([M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]]) / det
 
 
+_TRIA_MAX_ROWS = 16  # rows up to which tria is written out as Householder reflections
+_TRIA_MAX_COLS = 32  # ... and columns (model 1's square-root update is 12 x 16)
+
+
+def _tria_householder(A):
+    """``L`` of :func:`tria` by ``n`` Householder reflections applied from the right, each on
+    the whole array (a handful of elementwise operations and row sums per row of ``A``).
+
+    Reflection ``i`` maps the tail ``x = A[i, i:]`` of row ``i`` to ``(||x||, 0, ..)``, its
+    vector's first entry formed without cancellation (``-sum x_j^2 / (x_i + ||x||)`` for
+    ``x_i > 0``), so the diagonal comes out nonnegative without sign flips; a tail that already
+    is ``(x_i >= 0, 0, ..)`` is left alone.
+    """
+    n, m = A.shape
+    cols = jnp.arange(m)
+    rows = [A[i] for i in range(n)]
+    for i in range(n):
+        x = jnp.where(cols >= i, rows[i], 0)
+        xi = rows[i][i]
+        sigma = jnp.sum(jnp.where(cols > i, x * x, 0))
+        norm = jnp.sqrt(xi * xi + sigma)
+        vi = jnp.where(xi <= 0, xi - norm, -sigma / jnp.where(xi > 0, xi + norm, 1))
+        vtv = vi * vi + sigma
+        nontrivial = vtv > 0
+        tau = jnp.where(nontrivial, 2 / jnp.where(nontrivial, vtv, 1), 0)
+        v = jnp.where(cols == i, vi, x)
+        # Rows above i are zero on the reflection's support: only the rows below change.
+        for k in range(i + 1, n):
+            rows[k] = rows[k] - (tau * jnp.sum(rows[k] * v)) * v
+        rows[i] = jnp.where(cols < i, rows[i], jnp.where(cols == i, norm, 0))
+    return jnp.stack([r[:n] for r in rows])
+
+
+@jax.custom_jvp
+def _tria_small(A):
+    return _tria_householder(A)
+
+
+@_tria_small.defjvp
+def _tria_small_jvp(primals, tangents):
+    # The tangent of the Cholesky factor of M = A A^T, dL = L Phi(L^{-1} dM L^{-T}) with Phi
+    # the lower triangle and half the diagonal: the derivative of the result, right wherever
+    # A A^T is nonsingular -- unlike differentiating the reflections, which are not smooth
+    # where a row's tail vanishes.  Unrolled substitutions, so the tangent fuses as well.
+    (A,), (dA,) = primals, tangents
+    L = _tria_small(A)
+    n = L.shape[0]
+    dM = _mm_elementwise(dA, A.T)
+    dM = dM + dM.T
+    Le = [[L[i, j] for j in range(i + 1)] for i in range(n)]
+    inv_d = [1 / L[i, i] for i in range(n)]
+    Y = jnp.stack(forward_rows(Le, inv_d, [dM[i] for i in range(n)]))  # L^{-1} dM
+    X = jnp.stack(forward_rows(Le, inv_d, [Y[:, i] for i in range(n)]))  # L^{-1} dM L^{-T}
+    ii, jj = jnp.arange(n)[:, None], jnp.arange(n)[None, :]
+    Phi = jnp.where(ii > jj, X, jnp.where(ii == jj, 0.5 * X, 0))
+    return L, _mm_elementwise(L, Phi)
+
+
 def tria(A: Float[Array, "n m"]) -> Float[Array, "n n"]:
     r"""Lower-triangular square root of :math:`A A^\top`: ``L`` with ``L L^T = A A^T``,
-    ``L_ii >= 0``, from a QR factorisation of ``A^T`` (never forming ``A A^T``).
+    ``L_ii >= 0`` (never forming ``A A^T``).
 
     The building block of square-root filters: a sum of covariances
     ``S1 S1^T + S2 S2^T`` has the factor ``tria([S1, S2])``, with the conditioning of the
     factors rather than of their square.  Needs ``m >= n``; differentiable where ``A`` has
     full row rank.
+
+    Up to 16 rows and 32 columns the ``n`` Householder reflections are written out on the
+    array (:func:`_tria_householder`) and the derivative is that of the Cholesky factor of
+    ``A A^T`` (a custom JVP), both elementwise so that they fuse and compile inside
+    :func:`~jaxfusion._xla.one_kernel`; above, a LAPACK QR factorisation of ``A^T``.
     """
     n, m = A.shape
     if m < n:
         raise ValueError(f"tria needs at least as many columns as rows, got shape {A.shape}")
+    if n <= _TRIA_MAX_ROWS and m <= _TRIA_MAX_COLS:
+        return _tria_small(A)
+    return _tria_qr(A)
+
+
+def _tria_qr(A):
     R = jnp.linalg.qr(A.T, mode="r")  # (n, n) upper, A^T = Q R, A A^T = R^T R
     sign = jnp.where(jnp.diagonal(R) < 0, -1.0, 1.0).astype(A.dtype)
     return (R * sign[:, None]).T
