@@ -36,6 +36,7 @@ from ..ssm import FilterResult, NonlinearGaussianSSM
 from ._core import _symmetrise, measurement_update, predict, process_cov
 from ._inputs import check_output_shapes, prepare, working_dtype
 from ._online import OnlineArgs, aot_compile
+from ._square_root import check_square_root, factors, sqrt_forward_step
 
 __all__ = ["EKFState", "OnlineEKF", "ekf", "ekf_init", "ekf_online", "ekf_step"]
 
@@ -97,16 +98,24 @@ def _init(model: NonlinearGaussianSSM) -> EKFState:
     return EKFState(model.m0, model.P0, jnp.zeros((), dtype), jnp.zeros((), jnp.int32))
 
 
-def _forward(model, ys, us, q_scale, Rs, keep_F: bool = False):
+def _forward(model, ys, us, q_scale, Rs, keep_F: bool = False, square_root: bool = False):
     """Run the EKF scan (traced): the :class:`FilterResult`, and with ``keep_F`` also the
-    Jacobians ``F_k (N, nx, nx)`` of the predictions."""
+    Jacobians ``F_k (N, nx, nx)`` of the predictions -- in the square-root form
+    (:mod:`._square_root`) the tuple ``(S_{k|k}, S_{k+1|k}, F_k)`` of stacks instead."""
     model = model.astype(working_dtype(model))
     N = ys.shape[0]
     u0 = jnp.zeros((0,), model.m0.dtype) if us is None else us[0]
     check_output_shapes(model, model.m0, u0)
+    init = _init(model)
 
     def step(state, inputs):
         return _step(model, state, inputs, keep_F)
+
+    if square_root:
+        LQ, LR, init, q_scale, Rs = factors(model, q_scale, Rs)  # sqrt(q_scale), chol(Rs)
+
+        def step(state, inputs):
+            return sqrt_forward_step(model, LQ, LR, state, inputs, keep_F)
 
     # One kernel on CPU (_xla.one_kernel): the step's ~60 small operations would otherwise
     # each be dispatched separately by XLA:CPU's runtime, which costs more than they compute.
@@ -115,14 +124,16 @@ def _forward(model, ys, us, q_scale, Rs, keep_F: bool = False):
     # the step -- far less memory traffic, and a memory bound of (N, nx, nx) for long records.
     step = jax.checkpoint(step, prevent_cse=False)
     scan = one_kernel(lambda init, xs: jax.lax.scan(step, init, xs, length=N))
-    final, outs = scan(_init(model), (ys, us, q_scale, Rs))
+    final, outs = scan(init, (ys, us, q_scale, Rs))
     fr = FilterResult(*outs[:4], final.log_likelihood)
-    return (fr, outs[4]) if keep_F else fr
+    if not keep_F:
+        return fr
+    return fr, (outs[4:] if square_root else outs[4])
 
 
 @eqx.filter_jit
-def _ekf_jit(model, ys, us, q_scale, Rs) -> FilterResult:
-    return _forward(model, ys, us, q_scale, Rs)
+def _ekf_jit(model, ys, us, q_scale, Rs, square_root=False) -> FilterResult:
+    return _forward(model, ys, us, q_scale, Rs, square_root=square_root)
 
 
 # ---------------------------------------------------------------------------------------
@@ -135,6 +146,7 @@ def ekf(
     *,
     q_scale: Float[Array, " N"] | None = None,
     Rs: Float[Array, "N ny ny"] | None = None,
+    square_root: bool = False,
 ) -> FilterResult:
     r"""Extended Kalman filter over ``N`` samples.
 
@@ -152,6 +164,10 @@ def ekf(
         us: inputs ``(N, nu)`` or ``None`` (then ``f`` and ``h`` get a ``(0,)`` array).
         q_scale: optional ``(N,)`` nonnegative factors, ``Q_k = q_scale_k Q``.
         Rs: optional ``(N, ny, ny)`` time-varying measurement covariances (replace ``R``).
+        square_root: propagate Cholesky factors ``P = S S^T`` instead of covariances (the
+            square-root form, :mod:`jaxfusion.filters._square_root`): covariances positive
+            semidefinite and symmetric by construction; the same values in exact arithmetic
+            (the covariances reported are ``S S^T``).  See ``docs/square-root.md``.
 
     Returns:
         :class:`~jaxfusion.FilterResult` with ``filtered_means (N, nx)``, ``filtered_covs
@@ -172,6 +188,8 @@ def ekf(
     sample on; :func:`~jaxfusion.filters.check_finite` finds the first such sample.
     """
     model, ys, us, q_scale, Rs = prepare(model, ys, us, q_scale, Rs)
+    if check_square_root(square_root):
+        return _ekf_jit(model, ys, us, q_scale, Rs, True)
     return _ekf_jit(model, ys, us, q_scale, Rs)
 
 

@@ -39,6 +39,7 @@ from . import _batched as bl
 from ._core import _mm, _solve_unrolled, _symmetrise, process_cov
 from ._ekf import _forward
 from ._inputs import prepare, working_dtype
+from ._square_root import check_square_root, factors, sqrt_backward_step
 
 __all__ = ["eks"]
 
@@ -93,10 +94,33 @@ def _backward(model, fr, Fs, us, q_scale):
     return ms, Ps, Jts
 
 
+def _sqrt_backward(model, fr, kept, q_scale):
+    """The square-root backward scan (:func:`._square_root.sqrt_backward_step`), as
+    :func:`_backward`."""
+    S_f, S_p, Fs = kept
+    N = S_f.shape[0]
+    LQ, _, _, sq, _ = factors(model, q_scale, None)
+    last = (fr.filtered_means[-1], S_f[-1])
+
+    def step(carry, k):
+        inputs = (fr.filtered_means[k], S_f[k], fr.predicted_means[k + 1], S_p[k], Fs[k],
+                  None if sq is None else sq[k])  # fmt: skip
+        return sqrt_backward_step(model, LQ, carry, inputs)
+
+    _, (ms, Ps, Jts) = jax.lax.scan(step, last, jnp.arange(N - 1), reverse=True)
+    ms = jnp.concatenate([ms, last[0][None]], axis=0)
+    Ps = jnp.concatenate([Ps, fr.filtered_covs[-1][None]], axis=0)
+    return ms, Ps, Jts
+
+
 @eqx.filter_jit
-def _eks_jit(model, ys, us, q_scale, Rs) -> SmootherResult:
+def _eks_jit(model, ys, us, q_scale, Rs, square_root=False) -> SmootherResult:
     model = model.astype(working_dtype(model))
-    fr, Fs = _forward(model, ys, us, q_scale, Rs, keep_F=True)
+    fr, kept = _forward(model, ys, us, q_scale, Rs, keep_F=True, square_root=square_root)
+    if square_root:
+        ms, Ps, Jts = one_kernel(lambda *a: _sqrt_backward(model, *a))(fr, kept, q_scale)
+        return SmootherResult(ms, Ps, bl.mm(Ps[1:], Jts), fr.log_likelihood, fr)
+    Fs = kept
     # One kernel on CPU, as the forward scan (_xla.one_kernel).  The cross-covariances
     # P^s_{k+1} J_k^T are one batched product afterwards: a matrix product inside the kernel
     # costs more than the batched library call.
@@ -112,6 +136,7 @@ def eks(
     *,
     q_scale: Float[Array, " N"] | None = None,
     Rs: Float[Array, "N ny ny"] | None = None,
+    square_root: bool = False,
 ) -> SmootherResult:
     """Extended RTS smoother (forward :func:`~jaxfusion.filters.ekf`, backward RTS pass).
 
@@ -121,6 +146,9 @@ def eks(
         us: inputs ``(N, nu)`` or ``None``.
         q_scale: optional ``(N,)`` nonnegative factors, ``Q_k = q_scale_k Q``.
         Rs: optional ``(N, ny, ny)`` time-varying measurement covariances.
+        square_root: the square-root (Cholesky-factor) forms of the forward filter and of the
+            backward pass (:mod:`jaxfusion.filters._square_root`): every covariance positive
+            semidefinite by construction; the same values in exact arithmetic.
 
     Returns:
         :class:`~jaxfusion.SmootherResult`: ``smoothed_means (N, nx)``, ``smoothed_covs
@@ -139,4 +167,6 @@ def eks(
     sample on; :func:`~jaxfusion.filters.check_finite` finds the first such sample.
     """
     model, ys, us, q_scale, Rs = prepare(model, ys, us, q_scale, Rs, min_len=2)
+    if check_square_root(square_root):
+        return _eks_jit(model, ys, us, q_scale, Rs, True)
     return _eks_jit(model, ys, us, q_scale, Rs)
