@@ -197,7 +197,7 @@ _TRIA_MAX_COLS = 32  # ... and columns (model 1's square-root update is 12 x 16)
 
 def _tria_householder(A):
     """``L`` of :func:`tria` by ``n`` Householder reflections applied from the right, each on
-    the whole array (a handful of elementwise operations and row sums per row of ``A``).
+    the whole array (a handful of elementwise operations and one row sum per row of ``A``).
 
     Reflection ``i`` maps the tail ``x = A[i, i:]`` of row ``i`` to ``(||x||, 0, ..)``, its
     vector's first entry formed without cancellation (``-sum x_j^2 / (x_i + ||x||)`` for
@@ -206,22 +206,24 @@ def _tria_householder(A):
     """
     n, m = A.shape
     cols = jnp.arange(m)
-    rows = [A[i] for i in range(n)]
+    row_ids = jnp.arange(n)
     for i in range(n):
-        x = jnp.where(cols >= i, rows[i], 0)
-        xi = rows[i][i]
-        sigma = jnp.sum(jnp.where(cols > i, x * x, 0))
+        row = A[i]
+        xi = row[i]
+        tail = jnp.where(cols > i, row, 0)
+        sigma = jnp.sum(tail * tail)
         norm = jnp.sqrt(xi * xi + sigma)
         vi = jnp.where(xi <= 0, xi - norm, -sigma / jnp.where(xi > 0, xi + norm, 1))
         vtv = vi * vi + sigma
         nontrivial = vtv > 0
         tau = jnp.where(nontrivial, 2 / jnp.where(nontrivial, vtv, 1), 0)
-        v = jnp.where(cols == i, vi, x)
-        # Rows above i are zero on the reflection's support: only the rows below change.
-        for k in range(i + 1, n):
-            rows[k] = rows[k] - (tau * jnp.sum(rows[k] * v)) * v
-        rows[i] = jnp.where(cols < i, rows[i], jnp.where(cols == i, norm, 0))
-    return jnp.stack([r[:n] for r in rows])
+        v = jnp.where(cols == i, vi, tail)
+        # Rows above i are zero on the reflection's support, row i is known: only the rows
+        # below are reflected.
+        w = jnp.where(row_ids > i, tau * jnp.sum(A * v, axis=1), 0)
+        A = A - w[:, None] * v
+        A = jnp.where((row_ids[:, None] == i) & (cols >= i), jnp.where(cols == i, norm, 0), A)
+    return A[:, :n]
 
 
 @jax.custom_jvp

@@ -94,12 +94,11 @@ def _backward(model, fr, Fs, us, q_scale):
     return ms, Ps, Jts
 
 
-def _sqrt_backward(model, fr, kept, q_scale):
+def _sqrt_backward(model, fr, kept, LQ, sq):
     """The square-root backward scan (:func:`._square_root.sqrt_backward_step`), as
-    :func:`_backward`."""
+    :func:`_backward`; ``LQ = chol(Q)``, ``sq = sqrt(q_scale)`` or None."""
     S_f, S_p, Fs = kept
     N = S_f.shape[0]
-    LQ, _, _, sq, _ = factors(model, q_scale, None)
     last = (fr.filtered_means[-1], S_f[-1])
 
     def step(carry, k):
@@ -118,7 +117,8 @@ def _eks_jit(model, ys, us, q_scale, Rs, square_root=False) -> SmootherResult:
     model = model.astype(working_dtype(model))
     fr, kept = _forward(model, ys, us, q_scale, Rs, keep_F=True, square_root=square_root)
     if square_root:
-        ms, Ps, Jts = one_kernel(lambda *a: _sqrt_backward(model, *a))(fr, kept, q_scale)
+        LQ, _, _, sq, _ = factors(model, q_scale, None)  # outside: LAPACK is no kernel
+        ms, Ps, Jts = one_kernel(lambda *a: _sqrt_backward(model, *a))(fr, kept, LQ, sq)
         return SmootherResult(ms, Ps, bl.mm(Ps[1:], Jts), fr.log_likelihood, fr)
     Fs = kept
     # One kernel on CPU, as the forward scan (_xla.one_kernel).  The cross-covariances

@@ -145,7 +145,8 @@ def sqrt_measurement_update(m, S, y, h, u, LR):
     X, Y, S_post = L[:ny, :ny], L[ny:, :ny], L[ny:, ny:]
     z = _forward_subst(X, r)
     m_post = m + _mm(Y, z)
-    log_lik = -0.5 * jnp.sum(z * z) - jnp.sum(jnp.log(jnp.diagonal(X)))
+    # log det by entries: jnp.diagonal is a gather, whose transpose (a scatter) is no kernel
+    log_lik = -0.5 * jnp.sum(z * z) - sum(jnp.log(X[i, i]) for i in range(ny))
     return m_post, S_post, log_lik - 0.5 * _LOG_2PI * jnp.sum(o)
 
 
