@@ -1,6 +1,7 @@
 """Filters and smoothers for any :class:`~jaxfusion.NonlinearGaussianSSM`.
 
 - :func:`ekf`, :func:`eks`: extended Kalman filter and extended RTS smoother (offline, scan).
+  ``square_root=True`` selects their square-root (Cholesky-factor) forms.
 - :func:`ekf_init`, :func:`ekf_step`, :class:`EKFState`: the same EKF step, one sample at a time.
 - :func:`ekf_online`, :class:`OnlineEKF`: that step compiled ahead of time, model frozen in
   (lowest latency in a robot loop).
