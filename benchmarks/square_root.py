@@ -159,8 +159,9 @@ def main() -> None:
     notes = f"""
 Record: SIM1, the default path at 0.35 m/s then still, N = {N} samples at 2 kHz
 ({N * TS:.1f} s).  Errors against the standard form in float64 on the same model and
-record; "non-PSD": covariances (of N) with a negative smallest eigenvalue; "asymmetric": not exactly symmetric.  Time: one
-core, minimum CPU time of {REPEATS} runs, per step (EKS = forward and backward pass).
+record; "non-PSD": covariances (of N) with a negative smallest eigenvalue; "asymmetric":
+not exactly symmetric.  Time: one core, minimum CPU time of {REPEATS} runs, per step
+(EKS = forward and backward pass).
 """
     write_results(
         "square_root",
