@@ -105,6 +105,7 @@ def main() -> None:
                     "dtype": jnp.dtype(dtype).name,
                     "ekf_us": t_ekf,
                     "eks_us": t_eks,
+                    "loglik": float(ref.log_likelihood),
                     "loglik_diff": float(res.log_likelihood - ref.log_likelihood),
                 }
                 for name, m, m_ref in (
@@ -153,6 +154,7 @@ def main() -> None:
         ("nonpsd", "non-PSD filt / pred / smooth", "{}"),
         ("asym", "asymmetric filt / pred / smooth", "{}"),
         ("loglik_diff", "Δ log-lik", "{:.3g}"),
+        ("loglik", "log-lik (float64)", "{:.7g}"),
         ("ekf_us", "EKF [µs/step]", "{:.2f}"),
         ("eks_us", "EKS [µs/step]", "{:.2f}"),
     ]

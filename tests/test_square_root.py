@@ -8,8 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from test_ekf import _spd, _sym_dirs, linear_problem, numpy_kf, pendulum_problem
+from test_fast_path import _events_executed
 
 import jaxfusion as jf
+from jaxfusion import _xla
 from jaxfusion._linalg import tria
 
 TOL = 1e-10
@@ -168,12 +170,17 @@ def test_model1_square_root_equals_standard(model1_record):
     ys = ys.copy()
     ys[100:140, 2:] = np.nan  # accelerometer dropped out
     ys[300] = np.nan
-    kw = dict(q_scale=rng.uniform(0.5, 2.0, n), Rs=np.stack([model.R] * n) * 1.5)
-    ref = jf.eks(model, ys, us, **kw)
-    res = jf.eks(model, ys, us, square_root=True, **kw)
+    q_scale, Rs = rng.uniform(0.5, 2.0, n), np.stack([model.R] * n) * 1.5
+    ref = jf.eks(model, ys, us, q_scale=q_scale, Rs=Rs)
+    fn = jax.jit(lambda *a: jf.eks(model, *a[:2], q_scale=a[2], Rs=a[3], square_root=True))
+    res = fn(ys, us, q_scale, Rs)
     # the stiff model amplifies rounding: 1e-12 of a scale rather than 1e-15
     _assert_same(res, ref)
     _assert_same(res.filter, ref.filter)
+    if jax.default_backend() == "cpu" and _xla.fast_path_enabled():
+        # tria and the substitutions are elementwise: both scans still compile as kernels
+        events = _events_executed(fn, ys, us, q_scale, Rs)
+        assert events < n // 2, f"{events} thunks executed over {n} steps"
 
 
 def test_model1_float32_square_root_is_finite_and_psd(model1_record):

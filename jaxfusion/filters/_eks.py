@@ -32,6 +32,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._linalg import tria
 from .._types import Array, Float
 from .._xla import one_kernel
 from ..ssm import NonlinearGaussianSSM, SmootherResult
@@ -99,7 +100,7 @@ def _sqrt_backward(model, fr, kept, LQ, sq):
     :func:`_backward`; ``LQ = chol(Q)``, ``sq = sqrt(q_scale)`` or None."""
     S_f, S_p, Fs = kept
     N = S_f.shape[0]
-    last = (fr.filtered_means[-1], S_f[-1])
+    last = (fr.filtered_means[-1], tria(S_f[-1]))  # the filtered factors are (nx, nx + ny)
 
     def step(carry, k):
         inputs = (fr.filtered_means[k], S_f[k], fr.predicted_means[k + 1], S_p[k], Fs[k],

@@ -1,35 +1,39 @@
 r"""Square-root (Cholesky-factor) forms of the EKF and the extended RTS smoother.
 
-The filter carries a lower-triangular factor ``S`` of each covariance, ``P = S S^T``, and
-never forms a covariance to propagate it: every new factor is the triangular square root
-:func:`~jaxfusion._linalg.tria` of a stack of factors (``tria(A) A``-free: ``L L^T = A A^T``).
-A covariance computed so is positive semidefinite and symmetric by construction, whatever the
+The filter carries a factor ``S`` of each covariance, ``P = S S^T``, and never forms a
+covariance to propagate it: a new factor is either a product of factors or the triangular
+square root :func:`~jaxfusion._linalg.tria` of a stack of them (``L L^T = A A^T``).  A
+covariance computed so is positive semidefinite and symmetric by construction, whatever the
 rounding; the standard form (:mod:`._core`) relies on the Joseph form and symmetrisation for
 that.  The covariances the results report are ``S S^T``, so the result types are those of the
 standard form.
 
-- Prediction: ``m^- = f(m, u)``, ``S^- = tria([F S, G(m) chol(s Q)])``.
+- Prediction: ``m^- = f(m, u)``, ``S^- = tria([F S, G(m) chol(s Q)])`` (lower triangular).
 - Measurement update, with ``L_R = chol(R)`` and the missing components masked as in
-  :func:`~jaxfusion.filters.measurement_update` (row ``i`` of ``H S`` and of ``L_R`` zero, a
-  unit column for ``i``, residual 0):
+  :func:`~jaxfusion.filters.measurement_update` (rows ``i`` of ``H S`` and of ``L_R`` zero,
+  a unit column ``D = diag(missing)`` for them, residual 0):
 
   .. math::
 
-      \operatorname{tria}\begin{bmatrix} L_R & H S & D \\ 0 & S & 0 \end{bmatrix}
-      = \begin{bmatrix} X & 0 \\ Y & S^+ \end{bmatrix},
+      X = \operatorname{tria}[\,L_R \;\; H S \;\; D\,], \qquad
+      K^\top = (X X^\top)^{-1} H S S^\top, \qquad
+      S^+ = [\,S - K H S \;\; K L_R\,],
 
-  with ``D = diag(missing)``; then ``X X^T = H P H^T + R`` (masked) is the innovation
-  covariance's factor, ``Y = P H^T X^{-T}`` (the gain is ``K = Y X^{-1}``),
-  ``S^+ (S^+)^T = P - K X X^T K^T`` the posterior's, ``m^+ = m + Y (X^{-1} r)`` and
-  ``log p(y) = -||X^{-1} r||^2 / 2 - sum_i log X_ii - (n_obs / 2) log 2 pi``: one forward
-  substitution, no inverse.
+  so ``X X^T = H P H^T + R`` (masked), ``S^+ (S^+)^T`` is the Joseph form
+  ``(I - K H) P (I - K H)^T + K R K^T`` (an ``(nx, nx + ny)`` factor, triangularised by the
+  next prediction's ``tria``), ``m^+ = m + K r`` and
+  ``log p(y) = -||X^{-1} r||^2 / 2 - sum_i log X_ii - (n_obs / 2) log 2 pi``: substitutions
+  with ``X``, no inverse.
 - RTS step (the PSD sum of :mod:`._eks`, in factors): ``J = P_f F^T (P^-)^{-1}`` from two
   substitutions with the predicted factor ``S^-`` kept from the forward pass, then
   ``S^s = tria([(I - J F) S_f, J G chol(s Q), J S^s_next])`` and
   ``m^s = m_f + J (m^s_next - m^-)``.
 
-Speed: on the toolkit's sizes :func:`~jaxfusion._linalg.tria` and the substitutions are written
-out elementwise, so the scans still compile as one kernel on a CPU (:mod:`jaxfusion._xla`).
+Speed: on the toolkit's sizes :func:`~jaxfusion._linalg.tria`, the products and the
+substitutions are written out elementwise, so the scans still compile as one kernel on a CPU
+(:mod:`jaxfusion._xla`).  Triangularising only the ``ny`` rows of the innovation and the
+prediction's ``nx`` rows (instead of the ``(ny + nx)``-row array of the QR form of the update)
+does a third of the reflections' work.
 """
 
 from __future__ import annotations
@@ -41,9 +45,9 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import numpy as np
 
-from .._linalg import backward_rows, forward_rows, tria
+from .._linalg import backward_rows, forward_rows, small_matmul, tria
 from .._types import Array, Float
-from ._core import _mm, value_and_jacobian
+from ._core import value_and_jacobian
 
 __all__ = [
     "SquareRootState",
@@ -58,6 +62,12 @@ __all__ = [
 
 _LOG_2PI = math.log(2.0 * math.pi)
 _UNROLLED_MAX = 16  # triangular factors up to this size are substituted on their entries
+
+
+def _mm(A, B):
+    # Factors are (nx, nx + ny) and wider: the elementwise product up to inner size 16 (the
+    # filters' default bound is for nx x nx products), so that the scans stay one kernel.
+    return small_matmul(A, B, max_size=4096)
 
 
 class SquareRootState(NamedTuple):
@@ -130,22 +140,26 @@ def sqrt_predict(m, S, f, u, LQx):
 
 
 def sqrt_measurement_update(m, S, y, h, u, LR):
-    """Square-root measurement update (module docstring) of ``N(m, S S^T)`` with ``y`` (NaN =
-    missing component) and the factor ``LR`` of ``R``: ``(m^+ (nx,), S^+ (nx, nx),
-    log_lik ())``, the same values as :func:`~jaxfusion.filters.measurement_update`."""
+    """Square-root measurement update (module docstring) of ``N(m, S S^T)`` (``S (nx, k)``,
+    any factor) with ``y`` (NaN = missing component) and the factor ``LR`` of ``R``:
+    ``(m^+ (nx,), S^+ (nx, nx + ny), log_lik ())``, the same values as
+    :func:`~jaxfusion.filters.measurement_update` (``P^+ = S^+ (S^+)^T``)."""
     y_pred, H = value_and_jacobian(h, m, u)
     observed = ~jnp.isnan(y)
     o = observed.astype(S.dtype)
     r = jnp.where(observed, jnp.where(observed, y, 0) - y_pred, 0)
-    ny, nx = H.shape
-    top = jnp.concatenate([LR * o[:, None], _mm(H, S) * o[:, None], jnp.diag(1 - o)], axis=1)
-    zeros = jnp.zeros((nx, ny), S.dtype)
-    bottom = jnp.concatenate([zeros, S, zeros], axis=1)
-    L = tria(jnp.concatenate([top, bottom], axis=0))
-    X, Y, S_post = L[:ny, :ny], L[ny:, :ny], L[ny:, ny:]
+    HS = _mm(H, S) * o[:, None]
+    LRo = LR * o[:, None]
+    X = tria(jnp.concatenate([LRo, HS, jnp.diag(1 - o)], axis=1))  # X X^T = H P H^T + R
+    Kt = _cho_solve_factor(X, _mm(HS, S.T))  # (X X^T)^{-1} H P = K^T
+    K = Kt.T
     z = _forward_subst(X, r)
-    m_post = m + _mm(Y, z)
+    m_post = m + _mm(K, r)
+    # Joseph form in factors: (I - K H) P (I - K H)^T + K R K^T = S+ S+^T; the missing
+    # components' columns of K are zero, so the masked H S and L_R give the same products.
+    S_post = jnp.concatenate([S - _mm(K, HS), _mm(K, LRo)], axis=1)
     # log det by entries: jnp.diagonal is a gather, whose transpose (a scatter) is no kernel
+    ny = X.shape[0]
     log_lik = -0.5 * jnp.sum(z * z) - sum(jnp.log(X[i, i]) for i in range(ny))
     return m_post, S_post, log_lik - 0.5 * _LOG_2PI * jnp.sum(o)
 
