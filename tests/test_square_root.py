@@ -154,48 +154,53 @@ def test_bad_square_root_argument():
 # ---------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def model1_record():
+    """Model 1, 600 samples of a SIM1 record with an accelerometer drop-out and a missing row,
+    per-sample ``q_scale`` and ``Rs``, and the standard EKS on them (float64)."""
     from jaxfusion.studies._common import simulated_record
     from jaxfusion.studies.sizes import observer_path
 
     sc, _, log = simulated_record("SIM1", observer_path("tiny"), 1)
     model = jf.models.nonlinear(sc.nominal, sc.Ts)
     n = 600
-    return model, np.asarray(log.y)[:n], np.asarray(log.u)[:n]
+    ys, us = np.array(log.y)[:n], np.asarray(log.u)[:n]
+    ys[100:140, 2:] = np.nan
+    ys[300] = np.nan
+    q_scale = np.random.default_rng(5).uniform(0.5, 2.0, n)
+    Rs = np.stack([model.R] * n) * 1.5
+    ref = jf.eks(model, ys, us, q_scale=q_scale, Rs=Rs)
+    return model, (ys, us, q_scale, Rs), ref
+
+
+def _sqrt_eks(model):
+    return jax.jit(lambda y, u, q, R: jf.eks(model, y, u, q_scale=q, Rs=R, square_root=True))
 
 
 def test_model1_square_root_equals_standard(model1_record):
-    model, ys, us = model1_record
-    n = ys.shape[0]
-    rng = np.random.default_rng(5)
-    ys = ys.copy()
-    ys[100:140, 2:] = np.nan  # accelerometer dropped out
-    ys[300] = np.nan
-    q_scale, Rs = rng.uniform(0.5, 2.0, n), np.stack([model.R] * n) * 1.5
-    ref = jf.eks(model, ys, us, q_scale=q_scale, Rs=Rs)
-    fn = jax.jit(lambda *a: jf.eks(model, *a[:2], q_scale=a[2], Rs=a[3], square_root=True))
-    res = fn(ys, us, q_scale, Rs)
+    model, args, ref = model1_record
+    fn = _sqrt_eks(model)
+    res = fn(*args)
     # the stiff model amplifies rounding: 1e-12 of a scale rather than 1e-15
     _assert_same(res, ref)
     _assert_same(res.filter, ref.filter)
     if jax.default_backend() == "cpu" and _xla.fast_path_enabled():
-        # tria and the substitutions are elementwise: both scans still compile as kernels
-        events = _events_executed(fn, ys, us, q_scale, Rs)
+        # tria, the products and the substitutions are elementwise: both scans are kernels
+        n = args[0].shape[0]
+        events = _events_executed(fn, *args)
         assert events < n // 2, f"{events} thunks executed over {n} steps"
 
 
 def test_model1_float32_square_root_is_finite_and_psd(model1_record):
-    model, ys, us = model1_record
-    m32 = model.astype(jnp.float32)
-    res = jf.eks(m32, ys.astype(np.float32), us.astype(np.float32), square_root=True)
-    ref = jf.eks(model, ys, us, square_root=True)
+    model, args, ref = model1_record
+    res = _sqrt_eks(model.astype(jnp.float32))(*(a.astype(np.float32) for a in args))
     for name in ("smoothed_means", "smoothed_covs", "smoothed_cross_covs"):
         a = np.asarray(getattr(res, name))
         assert a.dtype == np.float32 and np.all(np.isfinite(a)), name
-    P = np.asarray(res.filter.filtered_covs, np.float64)
-    assert np.all(P == np.swapaxes(P, 1, 2))
-    # S S^T is PSD in exact arithmetic; its float32 rounding shifts eigenvalues by ~eps |P|
-    lam = np.linalg.eigvalsh(P).min(axis=1)
-    assert np.all(lam >= -1e-6 * np.abs(P).max(axis=(1, 2))), lam.min()
-    # the joint angles and their rates from the measurements: close to float64
+    for P in (res.filter.filtered_covs, res.filter.predicted_covs, res.smoothed_covs):
+        P = np.asarray(P, np.float64)
+        assert np.all(P == np.swapaxes(P, 1, 2))
+        # S S^T is PSD in exact arithmetic; its float32 rounding moves eigenvalues by ~eps |P|
+        lam = np.linalg.eigvalsh(P).min(axis=1)
+        assert np.all(lam >= -1e-6 * np.abs(P).max(axis=(1, 2))), lam.min()
+    # the four angles: within a few float32 roundings of ~1 rad of the float64 run
     err = np.abs(np.asarray(res.smoothed_means[:, :4], np.float64) - ref.smoothed_means[:, :4])
-    assert err.max() < 1e-4, err.max()
+    assert err.max() < 1e-5, err.max()
