@@ -36,7 +36,7 @@ from ..ssm import FilterResult, NonlinearGaussianSSM
 from ._core import _symmetrise, measurement_update, predict, process_cov
 from ._inputs import check_output_shapes, prepare, working_dtype
 from ._online import OnlineArgs, aot_compile
-from ._square_root import check_square_root, factors, sqrt_forward_step
+from ._square_root import check_square_root, factors, sqrt_forward_step, with_covariances
 
 __all__ = ["EKFState", "OnlineEKF", "ekf", "ekf_init", "ekf_online", "ekf_step"]
 
@@ -101,7 +101,7 @@ def _init(model: NonlinearGaussianSSM) -> EKFState:
 def _forward(model, ys, us, q_scale, Rs, keep_F: bool = False, square_root: bool = False):
     """Run the EKF scan (traced): the :class:`FilterResult`, and with ``keep_F`` also the
     Jacobians ``F_k (N, nx, nx)`` of the predictions -- in the square-root form
-    (:mod:`._square_root`) the tuple ``(S_{k|k}, S_{k+1|k}, F_k)`` of stacks instead."""
+    (:mod:`._square_root`) the tuple ``(S_{k|k}, S_{k|k-1}, F_k)`` of stacks instead."""
     model = model.astype(working_dtype(model))
     N = ys.shape[0]
     u0 = jnp.zeros((0,), model.m0.dtype) if us is None else us[0]
@@ -125,10 +125,10 @@ def _forward(model, ys, us, q_scale, Rs, keep_F: bool = False, square_root: bool
     step = jax.checkpoint(step, prevent_cse=False)
     scan = one_kernel(lambda init, xs: jax.lax.scan(step, init, xs, length=N))
     final, outs = scan(init, (ys, us, q_scale, Rs))
+    if square_root:
+        outs = with_covariances(outs)
     fr = FilterResult(*outs[:4], final.log_likelihood)
-    if not keep_F:
-        return fr
-    return fr, (outs[4:] if square_root else outs[4])
+    return (fr, outs[4]) if keep_F else fr
 
 
 @eqx.filter_jit

@@ -103,7 +103,7 @@ def _sqrt_backward(model, fr, kept, LQ, sq):
     last = (fr.filtered_means[-1], tria(S_f[-1]))  # the filtered factors are (nx, nx + ny)
 
     def step(carry, k):
-        inputs = (fr.filtered_means[k], S_f[k], fr.predicted_means[k + 1], S_p[k], Fs[k],
+        inputs = (fr.filtered_means[k], S_f[k], fr.predicted_means[k + 1], S_p[k + 1], Fs[k],
                   None if sq is None else sq[k])  # fmt: skip
         return sqrt_backward_step(model, LQ, carry, inputs)
 

@@ -47,6 +47,7 @@ import numpy as np
 
 from .._linalg import backward_rows, forward_rows, small_matmul, tria
 from .._types import Array, Float
+from . import _batched as bl
 from ._core import value_and_jacobian
 
 __all__ = [
@@ -58,6 +59,7 @@ __all__ = [
     "sqrt_forward_step",
     "sqrt_measurement_update",
     "sqrt_predict",
+    "with_covariances",
 ]
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -175,8 +177,9 @@ def sqrt_forward_step(model, LQ, LR, state: SquareRootState, inputs, keep: bool 
         inputs: ``(y_k, u_k | None, sqrt(q_scale_k) | None, chol(R_k) | None)``.
 
     Returns:
-        ``(new_state, (m_{k|k}, P_{k|k}, m_{k|k-1}, P_{k|k-1}))`` (covariances ``S S^T``), and
-        with ``keep`` also ``(S_{k|k}, S_{k+1|k}, F_k)`` for the smoother.
+        ``(new_state, (m_{k|k}, S_{k|k}, m_{k|k-1}, S_{k|k-1}))`` (factors, ``S_{k|k}`` of shape
+        ``(nx, nx + ny)``; :func:`with_covariances` turns the stacks into covariances), and
+        with ``keep`` also ``F_k`` for the smoother.
     """
     y, u, sq, LR_k = inputs
     dtype = state.mean.dtype
@@ -186,9 +189,18 @@ def sqrt_forward_step(model, LQ, LR, state: SquareRootState, inputs, keep: bool 
     m_f, S_f, ll = sqrt_measurement_update(state.mean, state.chol, y, model.h, u, LR)
     m_p, S_p, F = sqrt_predict(m_f, S_f, model.f, u, noise_factor(model.G, m_f, LQ, sq))
     new = SquareRootState(m_p, S_p, state.log_likelihood + ll, state.step + 1)
-    S = state.chol
-    outs = (m_f, _mm(S_f, S_f.T), state.mean, _mm(S, S.T))
-    return new, (outs + (S_f, S_p, F) if keep else outs)
+    outs = (m_f, S_f, state.mean, state.chol)
+    return new, (outs + (F,) if keep else outs)
+
+
+def with_covariances(outs):
+    """The stacked outputs of :func:`sqrt_forward_step` with the covariances ``S S^T`` in
+    place of the factors -- one batched product each after the scan, cheaper than a product
+    per step inside it -- and, when the Jacobians were kept, ``(S_{k|k}, S_{k|k-1}, F_k)``
+    appended as one tuple."""
+    m_f, S_f, m_p, S_p, *F = outs
+    covs = (m_f, bl.mm(S_f, bl.mT(S_f)), m_p, bl.mm(S_p, bl.mT(S_p)))
+    return covs + ((S_f, S_p, F[0]),) if F else covs
 
 
 def sqrt_backward_step(model, LQ, carry, inputs):
