@@ -17,6 +17,7 @@ theme:
 nav:
   - Home: index.md
   - Write your own model: own-model.md
+  - Square-root filters: square-root.md
   - Examples:
       - notebooks/01_robot_and_simulation.ipynb
       - notebooks/02_observers.ipynb
@@ -35,6 +36,7 @@ nav:
           - benchmarks/results/tuning_all_cores.md
           - benchmarks/results/gradients.md
           - benchmarks/results/montecarlo.md
+          - benchmarks/results/square_root.md
   - Command line: cli.md
   - File formats: formats.md
   - API reference:
