@@ -12,7 +12,7 @@ from test_fast_path import _events_executed
 
 import jaxfusion as jf
 from jaxfusion import _xla
-from jaxfusion._linalg import tria
+from jaxfusion._linalg import _tria_qr, tria
 
 TOL = 1e-10
 
@@ -67,6 +67,10 @@ def test_tria_gradient_matches_finite_differences(triangular):
         return jnp.sum(W * jnp.sin(tria(A)))
 
     g = np.asarray(jax.grad(loss)(jnp.asarray(A)))
+    # the written-out reflections and the LAPACK QR path agree, values and gradients
+    qr = jax.jit(lambda A: jnp.sum(W * jnp.sin(_tria_qr(A))))
+    np.testing.assert_allclose(float(loss(A)), float(qr(A)), rtol=1e-13)
+    np.testing.assert_allclose(g, jax.grad(qr)(jnp.asarray(A)), atol=1e-12)
     eps = 1e-6
     for i in range(4):
         for j in range(6):

@@ -195,8 +195,8 @@ def sqrt_forward_step(model, LQ, LR, state: SquareRootState, inputs, keep: bool 
 
 def with_covariances(outs):
     """The stacked outputs of :func:`sqrt_forward_step` with the covariances ``S S^T`` in
-    place of the factors -- one batched product each after the scan, cheaper than a product
-    per step inside it -- and, when the Jacobians were kept, ``(S_{k|k}, S_{k|k-1}, F_k)``
+    place of the factors (one batched product each, after the scan: nothing downstream in the
+    recursion needs them) and, when the Jacobians were kept, ``(S_{k|k}, S_{k|k-1}, F_k)``
     appended as one tuple."""
     m_f, S_f, m_p, S_p, *F = outs
     covs = (m_f, bl.mm(S_f, bl.mT(S_f)), m_p, bl.mm(S_p, bl.mT(S_p)))
