@@ -7,7 +7,8 @@ pentagon at 0.35 m/s, then still to the end (as ``benchmarks/filters.py``, twice
 noise seed 0.  Model: ``jaxfusion.models.nonlinear(robot, Ts,
 qa0=...)`` (8 states, 4 measurements, the state-dependent noise map ``G(x)``), and a variant
 with motor encoders 10x more precise (``qm_std / 10``): the Kalman gain of those channels
-near one, where a covariance update loses the most digits.
+near one, where a covariance update loses the most digits; and one with the process noise
+100x smaller (``torque_std / 100``: a filter that trusts its model, small covariances).
 
 For each case the reference is the standard form in float64 (the square-root form in float64
 equals it to ~1e-12).  Rows: form x dtype; errors of the filtered (EKF) and smoothed (EKS)
@@ -88,6 +89,9 @@ def main() -> None:
     cases = {
         "model 1": jf.models.nonlinear(rb, TS, qa0=traj.qa[0]),
         "model 1, qm_std / 10": jf.models.nonlinear(rb, TS, qa0=traj.qa[0], qm_std=QM_STD / 10),
+        "model 1, torque_std / 100": jf.models.nonlinear(
+            rb, TS, qa0=traj.qa[0], torque_std=(0.3, 0.1, 0.3, 0.1)
+        ),
     }
     rows = []
     for case, model in cases.items():
