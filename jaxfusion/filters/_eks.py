@@ -32,6 +32,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .._linalg import tria
 from .._types import Array, Float
 from .._xla import one_kernel
 from ..ssm import NonlinearGaussianSSM, SmootherResult
@@ -39,6 +40,7 @@ from . import _batched as bl
 from ._core import _mm, _solve_unrolled, _symmetrise, process_cov
 from ._ekf import _forward
 from ._inputs import prepare, working_dtype
+from ._square_root import check_square_root, factors, sqrt_backward_step
 
 __all__ = ["eks"]
 
@@ -97,11 +99,33 @@ def _backward(model, fr, Fs, us, q_scale, Omegas=None):
     return ms, Ps, Jts
 
 
-def _eks_traced(model, ys, us, q_scale, Rs) -> SmootherResult:
+def _sqrt_backward(model, fr, kept, LQ, sq):
+    """The square-root backward scan (:func:`._square_root.sqrt_backward_step`), as
+    :func:`_backward`; ``LQ = chol(Q)``, ``sq = sqrt(q_scale)`` or None."""
+    S_f, S_p, Fs = kept
+    N = S_f.shape[0]
+    last = (fr.filtered_means[-1], tria(S_f[-1]))  # the filtered factors are (nx, nx + ny)
+
+    def step(carry, k):
+        inputs = (fr.filtered_means[k], S_f[k], fr.predicted_means[k + 1], S_p[k + 1], Fs[k],
+                  None if sq is None else sq[k])  # fmt: skip
+        return sqrt_backward_step(model, LQ, carry, inputs)
+
+    _, (ms, Ps, Jts) = jax.lax.scan(step, last, jnp.arange(N - 1), reverse=True)
+    ms = jnp.concatenate([ms, last[0][None]], axis=0)
+    Ps = jnp.concatenate([Ps, fr.filtered_covs[-1][None]], axis=0)
+    return ms, Ps, Jts
+
+
+def _eks_traced(model, ys, us, q_scale, Rs, square_root=False) -> SmootherResult:
     """The extended RTS smoother, traced (also each pass of the iterated smoothers)."""
     model = model.astype(working_dtype(model))
-    fr, Fs = _forward(model, ys, us, q_scale, Rs, keep_F=True)
-    return _smooth(model, fr, Fs, us, q_scale)
+    fr, kept = _forward(model, ys, us, q_scale, Rs, keep_F=True, square_root=square_root)
+    if square_root:
+        LQ, _, _, sq, _ = factors(model, q_scale, None)  # outside: LAPACK is no kernel
+        ms, Ps, Jts = one_kernel(lambda *a: _sqrt_backward(model, *a))(fr, kept, LQ, sq)
+        return SmootherResult(ms, Ps, bl.mm(Ps[1:], Jts), fr.log_likelihood, fr)
+    return _smooth(model, fr, kept, us, q_scale)
 
 
 def _smooth(model, fr, Fs, us, q_scale, Omegas=None) -> SmootherResult:
@@ -124,6 +148,7 @@ def eks(
     *,
     q_scale: Float[Array, " N"] | None = None,
     Rs: Float[Array, "N ny ny"] | None = None,
+    square_root: bool = False,
 ) -> SmootherResult:
     """Extended RTS smoother (forward :func:`~jaxfusion.filters.ekf`, backward RTS pass).
 
@@ -133,6 +158,9 @@ def eks(
         us: inputs ``(N, nu)`` or ``None``.
         q_scale: optional ``(N,)`` nonnegative factors, ``Q_k = q_scale_k Q``.
         Rs: optional ``(N, ny, ny)`` time-varying measurement covariances.
+        square_root: the square-root (Cholesky-factor) forms of the forward filter and of the
+            backward pass (:mod:`jaxfusion.filters._square_root`): every covariance positive
+            semidefinite by construction; the same values in exact arithmetic.
 
     Returns:
         :class:`~jaxfusion.SmootherResult`: ``smoothed_means (N, nx)``, ``smoothed_covs
@@ -151,4 +179,6 @@ def eks(
     sample on; :func:`~jaxfusion.filters.check_finite` finds the first such sample.
     """
     model, ys, us, q_scale, Rs = prepare(model, ys, us, q_scale, Rs, min_len=2)
+    if check_square_root(square_root):
+        return _eks_jit(model, ys, us, q_scale, Rs, True)
     return _eks_jit(model, ys, us, q_scale, Rs)
