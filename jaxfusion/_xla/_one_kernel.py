@@ -123,10 +123,10 @@ def _compilable(module, op, seen) -> bool:
 
 def _integer_scalar_operand(call) -> bool:
     """Whether ``call`` takes an integer scalar.  A derivative's call built outside ``jit`` (an
-    eager ``jax.grad``) receives such residuals -- loop counters, a platform index -- which XLA's
-    simplifications can leave without uses inside the callee, and the legacy emitter aborts the
-    process on a callee parameter without uses (``ir_emitter.cc``: "All or none of the slices
-    should have an explicit index"); such a call stays an ordinary one."""
+    eager ``jax.grad``) receives such residuals -- loop counters, a platform index -- which
+    XLA's simplifications can leave without uses inside the callee, and the legacy emitter
+    aborts the process on a callee parameter without uses (``ir_emitter.cc``: "All or none of
+    the slices should have an explicit index"); such a derived call stays an ordinary one."""
     for v in call.operands:
         t = ir.ShapedType(v.type)
         if t.has_rank and t.rank == 0 and str(t.element_type).startswith(("i", "ui")):
@@ -139,12 +139,14 @@ def _operation(value):
     return owner.operation if hasattr(owner, "operation") else owner
 
 
-def _tag_call(module, call) -> None:
+def _tag_call(module, call, derived: bool = False) -> None:
     """Give ``call`` the one-kernel attributes if its callee is compilable as one kernel, behind
     an optimisation barrier on its operands: it keeps XLA from propagating constant arguments
     into the callee, which would leave parameters without uses (the legacy emitter aborts on
-    those)."""
-    if _integer_scalar_operand(call) or not _compilable(module, _callee(module, call), set()):
+    those).  ``derived``: the call is a derivative's (see :func:`_integer_scalar_operand`)."""
+    if derived and _integer_scalar_operand(call):
+        return
+    if not _compilable(module, _callee(module, call), set()):
         return
     attrs = {}
     if "mhlo.frontend_attributes" in call.attributes:
@@ -182,7 +184,7 @@ def _tag_lowering(ctx, *values, strict):
             for v in values:
                 op = _operation(v)
                 if op.name == "func.call":
-                    _tag_call(module, op)
+                    _tag_call(module, op, derived=True)
     except Exception as e:  # noqa: BLE001 - an unexpected IR shape only costs the speed-up
         _switch.mark_unavailable(f"unexpected lowered program: {type(e).__name__}: {e}")
         _switch.warn_if_off()
