@@ -11,7 +11,15 @@ import jax
 import numpy as np
 
 from .._files import atomic_write
-from ..filters import ekf, eks, linear_observer, linear_observer_from_model, particle_filter
+from ..filters import (
+    ekf,
+    eks,
+    ieks,
+    linear_observer,
+    linear_observer_from_model,
+    particle_filter,
+    ukf,
+)
 from ..models import BUILDERS, model_data, tcp_from_states
 from ..sim import get_scenario, make_trajectory, simulate_jit
 
@@ -23,7 +31,7 @@ class ObserverSpec:
     name: str
     label: str
     model: str
-    estimator: str  # "ekf" | "eks" | "pf" | "linear"
+    estimator: str  # "ekf" | "eks" | "pf" | "linear" | "ukf" | "ieks"
 
 
 OBSERVERS = (
@@ -33,11 +41,19 @@ OBSERVERS = (
     ObserverSpec("OBS4", "PF (EKF proposal), model 2", "linear_dynamics", "pf"),
     ObserverSpec("OBS5", "EKF, model 3", "acceleration_input", "ekf"),
     ObserverSpec("OBS6", "linear observer, model 4", "linear_acceleration_input", "linear"),
+    # Beyond the seed: a sigma-point filter and the iterated smoother on model 1.
+    ObserverSpec("UKF", "UKF (kappa = 0), model 1", "nonlinear", "ukf"),
+    ObserverSpec("IEKS", "IEKS (5 passes), model 1", "nonlinear", "ieks"),
 )
+
+# kappa = 0: the default 3 - nx makes the unscented weights indefinite for model 1 (nx >= 8).
+UKF_KAPPA = 0.0
+IEKS_PASSES = 5
 
 
 def observer_spec(name: str) -> ObserverSpec:
-    """The :class:`ObserverSpec` called ``name`` (``OBS1`` .. ``OBS6``, any case).
+    """The :class:`ObserverSpec` called ``name`` (``OBS1`` .. ``OBS6``, ``UKF``, ``IEKS``, any
+    case).
 
     Raises:
         ValueError: unknown ``name``.
@@ -55,8 +71,8 @@ def build_model(spec: ObserverSpec, robot, Ts, bias: bool, qa0):
 
 def observer_result(spec: ObserverSpec, robot, Ts, record, bias: bool, qa0, key=None, opts=None):
     """The estimator's whole result on ``record`` (a log): a :class:`~jaxfusion.FilterResult`
-    (EKF), :class:`~jaxfusion.SmootherResult` (EKS), particle-filter result, or the linear
-    observer's ``(N, nx)`` estimates."""
+    (EKF, UKF), :class:`~jaxfusion.SmootherResult` (EKS, IEKS), particle-filter result, or the
+    linear observer's ``(N, nx)`` estimates."""
     opts = {} if opts is None else dict(opts)
     model = build_model(spec, robot, Ts, bias, qa0)
     ys, us = model_data(spec.model, robot, Ts, record)
@@ -64,6 +80,10 @@ def observer_result(spec: ObserverSpec, robot, Ts, record, bias: bool, qa0, key=
         return ekf(model, ys, us)
     if spec.estimator == "eks":
         return eks(model, ys, us)
+    if spec.estimator == "ukf":
+        return ukf(model, ys, us, kappa=UKF_KAPPA)
+    if spec.estimator == "ieks":
+        return ieks(model, ys, us, num_iter=IEKS_PASSES)
     if spec.estimator == "pf":
         key = jax.random.PRNGKey(0) if key is None else key
         n = int(opts.get("num_particles", 300))
@@ -74,7 +94,13 @@ def observer_result(spec: ObserverSpec, robot, Ts, record, bias: bool, qa0, key=
     raise ValueError(f"unknown estimator {spec.estimator!r}")
 
 
-_MEANS = {"ekf": "filtered_means", "eks": "smoothed_means", "pf": "means"}
+_MEANS = {
+    "ekf": "filtered_means",
+    "ukf": "filtered_means",
+    "eks": "smoothed_means",
+    "ieks": "smoothed_means",
+    "pf": "means",
+}
 
 
 def state_estimates(spec: ObserverSpec, result):

@@ -45,7 +45,7 @@ def observers_table(result) -> str:
             lines.append(f"| {r.observer} | {r.label} | {bias} | {r.note} | – | – | – |")
             continue
         if r.us_per_step is not None:
-            us = f"{r.us_per_step:.1f}"
+            us = f"{r.us_per_step:.1f}" + (f" ({r.note})" if r.note else "")
         else:
             us = "offline" if r.observer == "OBS2" else "–"
         rt = "–" if r.realtime_factor is None else f"{r.realtime_factor:.1f}"

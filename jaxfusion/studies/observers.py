@@ -13,11 +13,16 @@ OBS3    EKF                        2: linear dynamics, jerk input
 OBS4    particle filter, EKF prop  2: linear dynamics, jerk input
 OBS5    EKF                        3: nonlinear, acceleration input
 OBS6    linear observer (poles)    4: linear, acceleration input
+UKF     unscented KF (kappa = 0)   1: nonlinear (beyond the seed)
+IEKS    iterated EKS (5 passes)    1: nonlinear (offline, beyond the seed)
 ======  =========================  =====================================
+
+The UKF and the IEKS are timed offline (the whole record, per sample), noted in the row.
 """
 
 from __future__ import annotations
 
+import time
 from typing import NamedTuple
 
 import jax
@@ -32,6 +37,7 @@ from ._common import (
     OBSERVERS,
     ObserverSpec,
     build_model,
+    observer_result,
     run_observer,
     simulated_record,
     tcp_errors,
@@ -59,7 +65,8 @@ class ObserverRow(NamedTuple):
 
     ``rmse_mm``/``max_mm``: TCP error on the evaluation part [mm] (``None`` when the model has
     no observer gain, see ``note``); ``us_per_step``: median wall time of one online step
-    [µs] (``None``: not timed, or offline); ``realtime_factor``: ``Ts / t_step``.
+    [µs] (``None``: not timed, or the offline smoother; the UKF and IEKS: the whole record's
+    time per sample, ``note`` says so); ``realtime_factor``: ``Ts / t_step``.
     """
 
     observer: str
@@ -115,9 +122,29 @@ class ObserverStudyResult(NamedTuple):
         raise KeyError((observer, bias))
 
 
+def offline_timing(spec: ObserverSpec, robot, Ts, record, bias, qa0, repeats=5) -> float:
+    """Best µs per sample of ``spec``'s whole-record run (compiled first)."""
+    run = lambda: jax.block_until_ready(observer_result(spec, robot, Ts, record, bias, qa0))  # noqa: E731
+    run()
+    best = min(_seconds(run) for _ in range(repeats))
+    return 1e6 * best / int(record.t.shape[0])
+
+
+def _seconds(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+OFFLINE_TIMED = ("ukf", "ieks")
+
+
 def online_timing(spec: ObserverSpec, robot, Ts, record, bias, qa0, opts=None, repeats=200):
-    """Median µs per online step of ``spec`` (``None`` for the offline smoother)."""
+    """Median µs per online step of ``spec`` (``None`` for the offline smoother; the UKF and
+    IEKS: :func:`offline_timing`)."""
     opts = {} if opts is None else dict(opts)
+    if spec.estimator in OFFLINE_TIMED:
+        return offline_timing(spec, robot, Ts, record, bias, qa0)
     model = build_model(spec, robot, Ts, bias, qa0)
     ys, us = model_data(spec.model, robot, Ts, record)
     ys, us = np.asarray(ys), np.asarray(us)
@@ -191,7 +218,8 @@ def observer_study(
         e, rmse, emax = tcp_errors(p, log.tcp, log.eval_mask)
         us = online_timing(spec, sc.nominal, sc.Ts, log, bias, qa0, opts) if timing else None
         rt = None if us is None else 1e6 * sc.Ts / us
-        rows.append(ObserverRow(spec.name, spec.label, bool(bias), rmse, emax, us, rt))
+        note = "timed offline" if timing and spec.estimator in OFFLINE_TIMED else ""
+        rows.append(ObserverRow(spec.name, spec.label, bool(bias), rmse, emax, us, rt, note))
         estimates[spec.name, bool(bias)], errors[spec.name, bool(bias)] = p, e
     traces = ObserverTraces(
         t=np.asarray(log.t),
