@@ -33,7 +33,6 @@ is below JAX's stable API: any failure falls back to the original function with 
 from __future__ import annotations
 
 import contextlib
-import functools
 import warnings
 
 import jax
@@ -330,17 +329,25 @@ def _fall_back(fn, e: Exception) -> None:
             f"jaxfusion: could not rewrite {getattr(fn, '__name__', fn)!r} for one kernel "
             f"({type(e).__name__}: {e}); it runs as written (same values, slower).",
             _switch.FastPathWarning,
-            stacklevel=4,
+            stacklevel=3,
         )
 
 
-def fusible(fn):
-    """``fn`` with its small products, solves and constant scatters written elementwise (see
-    the module docstring); ``fn`` itself when the fast path is off.  Arguments are arrays (or
-    pytrees of arrays); the result has ``fn``'s structure."""
+class _Fusible:
+    """``fn`` rewritten (:func:`fusible`); every other attribute is ``fn``'s (a model function
+    may carry methods its filter reads)."""
 
-    @functools.wraps(fn)
-    def wrapped(*args):
+    __slots__ = ("_fn", "__wrapped__", "__weakref__")
+
+    def __init__(self, fn):
+        self._fn = fn
+        self.__wrapped__ = fn
+
+    def __getattr__(self, name):
+        return getattr(self._fn, name)
+
+    def __call__(self, *args):
+        fn = self._fn
         if not _switch.fast_path_enabled():
             return fn(*args)
         flat, tree = jax.tree_util.tree_flatten(args)
@@ -356,4 +363,10 @@ def fusible(fn):
             return fn(*args)
         return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(shapes), outs)
 
-    return wrapped
+
+def fusible(fn):
+    """``fn`` with its small products, solves and constant scatters written elementwise (see
+    the module docstring); ``fn`` itself when the fast path is off.  Arguments are arrays (or
+    pytrees of arrays); the result has ``fn``'s structure.  Other attributes of the returned
+    callable are ``fn``'s."""
+    return _Fusible(fn)
