@@ -8,6 +8,10 @@ from ._em import alt2 as alt2
 from ._em import em as em
 from ._em import em_batch as em_batch
 from ._em import q_update as q_update
+from ._fit import FitResult as FitResult
+from ._fit import Identifiability as Identifiability
+from ._fit import fit as fit
+from ._fit import identifiability as identifiability
 from .covariance import estimate_R as estimate_R
 from .likelihood import negative_log_likelihood as negative_log_likelihood
 from .likelihood import output_error as output_error
