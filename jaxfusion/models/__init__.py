@@ -2,6 +2,8 @@
 :class:`~jaxfusion.NonlinearGaussianSSM`, plus data helpers and discretisation analysis.
 
 All four put ``q_a`` first in the state, so :func:`tcp_from_states` serves every model.
+:func:`robot_params` selects the robot's physical parameters by name for
+:func:`jaxfusion.tuning.fit` (starting values and the matching model-1 build).
 """
 
 from . import discretisation as discretisation
@@ -12,6 +14,11 @@ from ._linear_acceleration_input import linear_acceleration_input as linear_acce
 from ._linear_dynamics import linear_dynamics as linear_dynamics
 from ._linear_dynamics import triple_integrator as triple_integrator
 from ._nonlinear import nonlinear as nonlinear
+from ._robot_params import ROBOT_PARAMS as ROBOT_PARAMS
+from ._robot_params import RobotBuild as RobotBuild
+from ._robot_params import robot_params as robot_params
+from ._robot_params import robot_with as robot_with
+from ._robot_params import with_payload as with_payload
 from .data import MODEL_NAMES as MODEL_NAMES
 from .data import TCPOutput as TCPOutput
 from .data import model_data as model_data

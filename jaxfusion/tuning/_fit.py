@@ -15,7 +15,7 @@ samples of a ``d``-dimensional output, which assumes white residuals.
 
 The optimiser works in unconstrained coordinates ``z``: ``z = log x`` for the entries named in
 ``positive`` (so every step keeps them positive), ``z = x`` for the others, and sees
-``theta = (z - z0) / s`` with ``s = 1`` for log entries and a scale ``s`` (the prior's std, else
+``theta = (z - z0) / s`` with ``s = 1`` for log entries and a scale ``s`` (given, else
 ``|x0|``, else 1) for the others, so that one step size suits parameters of any unit.  Adam (any
 optax transformation) runs in :func:`~jaxfusion.tuning.run_optimiser`'s compiled loop with early
 stopping; a damped Newton (Levenberg–Marquardt) finish on the observed information follows.
@@ -328,7 +328,6 @@ def _check_prior(prior, params0: dict):
     names = list(params0)
     mean = [jnp.ravel(params0[n]) for n in names]
     prec = [jnp.zeros(params0[n].size, params0[n].dtype) for n in names]
-    std_of = {}
     for name, value in (prior or {}).items():
         if name not in params0:
             raise ValueError(f"prior: unknown parameter {name!r} (params0 has {names})")
@@ -352,11 +351,10 @@ def _check_prior(prior, params0: dict):
         if not bool(jnp.all((sd > 0) & jnp.isfinite(sd))):
             raise ValueError(f"prior[{name!r}] std must be positive and finite")
         mean[i], prec[i] = jnp.ravel(mu), jnp.ravel(1.0 / sd**2)
-        std_of[name] = sd
-    return jnp.concatenate(mean), jnp.concatenate(prec), std_of
+    return jnp.concatenate(mean), jnp.concatenate(prec)
 
 
-def _make_spec(params0, positive, prior_std, scale) -> _Spec:
+def _make_spec(params0, positive, scale) -> _Spec:
     names = tuple(params0)
     for name in positive:
         if name not in params0:
@@ -379,8 +377,6 @@ def _make_spec(params0, positive, prior_std, scale) -> _Spec:
             si = jnp.broadcast_to(jnp.asarray(scale[name], x0.dtype), x0.shape)
             if not bool(jnp.all(si > 0)):
                 raise ValueError(f"scale[{name!r}] must be positive")
-        elif name in prior_std:
-            si = prior_std[name]
         else:
             si = jnp.where(jnp.abs(x0) > 0, jnp.abs(x0), 1.0)
         s.append(jnp.ravel(si))
@@ -435,8 +431,9 @@ def fit(
             ``learning_rate`` in the scaled coordinates unless ``optimizer`` is given; early
             stopping as in :func:`~jaxfusion.tuning.optimise_Q`); ``steps=0`` skips it.
         newton_steps: accepted Levenberg–Marquardt steps at most (0: none).
-        scale: optional ``{name: scale}`` for entries not in ``positive`` (default: the
-            prior's std, else ``|x0|``, else 1).
+        scale: optional ``{name: scale}`` for entries not in ``positive`` (default ``|x0|``,
+            else 1): the unit of the optimiser's coordinates and of the identifiability
+            report.
         exact_hessian: ``jax.hessian`` instead of central differences of the gradient.
         fd_step: the central-difference step in the scaled coordinates.
         rcond: see :func:`identifiability`.
@@ -453,8 +450,8 @@ def fit(
     """
     params0 = _check_params0(params0)
     positive = tuple(positive)
-    mean, prec, prior_std = _check_prior(prior, params0)
-    spec = _make_spec(params0, positive, prior_std, scale)
+    mean, prec = _check_prior(prior, params0)
+    spec = _make_spec(params0, positive, scale)
     n = int(spec.z0.shape[0])
     ys = as_array("ys", ys, ndim=2)
     if ys.shape[0] <= n:
@@ -498,7 +495,7 @@ def fit(
     Hp = np.asarray(_exact_hessian(prior_loss, theta)) if float(jnp.sum(prec)) > 0 else 0.0
     s = np.asarray(spec.s)
     Hz = H / np.outer(s, s)
-    cov = _inverse(Hz)
+    cov = _inverse(Hz, rcond)
     var = np.diag(cov)
     sd_z = np.sqrt(np.where(np.isfinite(var) & (var > 0), var, np.inf))
     with np.errstate(invalid="ignore"):
@@ -521,11 +518,15 @@ def fit(
                      jnp.asarray(history), best_k, stopped, len(newton), report)  # fmt: skip
 
 
-def _inverse(H) -> np.ndarray:
-    """``H^{-1}`` through the eigen-decomposition; directions with a non-positive eigenvalue
-    get an infinite variance."""
+def _inverse(H, rcond: float) -> np.ndarray:
+    """``H^{-1}`` through the eigen-decomposition, for the directions whose eigenvalue exceeds
+    ``rcond`` times the largest; a parameter with a component along any other direction gets
+    an infinite variance (and NaN covariances)."""
     w, V = np.linalg.eigh(0.5 * (H + H.T))
-    inv = np.where(w > 0, 1.0 / np.where(w > 0, w, 1.0), np.inf)
-    with np.errstate(invalid="ignore"):
-        C = (V * inv) @ V.T
+    good = w > rcond * max(float(w[-1]), 0.0)
+    C = (V[:, good] / w[good]) @ V[:, good].T
+    touched = np.any(np.abs(V[:, ~good]) > 1e-8, axis=1)
+    C[touched, :] = np.nan
+    C[:, touched] = np.nan
+    C[touched, touched] = np.inf
     return C
