@@ -11,7 +11,8 @@ For parameters ``x`` of ``build(x)`` (as for :func:`~jaxfusion.tuning.fit`),
 of the EKF log-likelihood ``l`` (nats per relative change of the parameter) and of the RMS
 output error ``e = sqrt(mean_k |output(xhat_k|k) - target_k|^2)`` (relative change of the error
 per relative change of the parameter), with ``c_i = x_i``, or a given scale where ``x_i = 0``
-(an accelerometer bias, say).  One reverse pass each, exact up to rounding.
+(an accelerometer bias, say).  One compiled program, a reverse pass for each, exact up to
+rounding.
 """
 
 from __future__ import annotations
@@ -56,15 +57,18 @@ class Sensitivity(NamedTuple):
 
 
 @eqx.filter_jit
-def _ll_and_grad(build, spec: _Spec, flat, ys, us):
-    ll = lambda x: -negative_log_likelihood(build(spec.split(x)), ys, us)
-    return jax.value_and_grad(ll)(flat)
+def _values_and_jacobian(build, spec: _Spec, flat, ys, us, output, target, mask):
+    """``(l, e)`` (``(l,)`` without ``target``) and their gradients ``(2 or 1, n)``: one
+    program, two reverse passes."""
 
+    def both(x):
+        model = build(spec.split(x))
+        v = [-negative_log_likelihood(model, ys, us)]
+        if target is not None:
+            v.append(jnp.sqrt(output_error(model, ys, us, output, target, mask)))
+        return jnp.stack(v)
 
-@eqx.filter_jit
-def _err_and_grad(build, spec: _Spec, flat, ys, us, output, target, mask):
-    rms = lambda x: jnp.sqrt(output_error(build(spec.split(x)), ys, us, output, target, mask))
-    return jax.value_and_grad(rms)(flat)
+    return both(flat), jax.jacrev(both)(flat)
 
 
 def sensitivity(
@@ -115,16 +119,16 @@ def sensitivity(
     c = jnp.concatenate(c)
     shapes = tuple(tuple(params[n].shape) for n in names)
     spec = _Spec(names, shapes, (False,) * len(names), jnp.zeros_like(flat), jnp.ones_like(c))
-    ll, g_ll = _ll_and_grad(build, spec, flat, ys, us)
-    d_ll = c * g_ll
-    err = d_err = None
     if target is not None:
         if output is None:
             raise ValueError("sensitivity: target= needs output=")
         target, mask = check_target(target, ys.shape[0], mask)
-        e, g_e = _err_and_grad(build, spec, flat, ys, us, output, target, mask)
-        err, d_err = float(e), c * g_e / e
+    v, J = _values_and_jacobian(build, spec, flat, ys, us, output, target, mask)
+    d_ll = c * J[0]
+    err = d_err = None
+    if target is not None:
+        err, d_err = float(v[1]), c * J[1] / v[1]
     key = np.abs(np.asarray(d_ll if d_err is None else d_err))
     labels = labels_of(params)
     ranking = tuple(labels[i] for i in np.argsort(-key, kind="stable"))
-    return Sensitivity(labels, c, float(ll), d_ll, err, d_err, ranking)
+    return Sensitivity(labels, c, float(v[0]), d_ll, err, d_err, ranking)
