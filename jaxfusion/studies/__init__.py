@@ -1,7 +1,7 @@
 """The seed's studies as functions returning typed results, with tables and figures apart.
 
-Each study module (``observers``, ``covariance``, ``em``, ``calibration``, ``simulation``,
-``estimate``) computes and returns a NamedTuple; ``_tables`` renders the results as markdown
+Each study module (``observers``, ``covariance``, ``em``, ``calibration``, ``identify``,
+``simulation``, ``estimate``) computes and returns a NamedTuple; ``_tables`` renders the results as markdown
 and ``_figures`` draws them; ``_common`` holds what the studies share (the observers, the TCP
 error, simulated records, writing files).  No study imports another.
 
@@ -56,9 +56,19 @@ def _calibration(args) -> str:
     return _wrote(calibration_table(r), r.files)
 
 
+def _identify(args) -> str:
+    from ._tables import identify_table
+    from .identify import identify_study
+
+    r = identify_study(args.size, out=args.out or os.path.join("out", "identify"),
+                       seed=args.seed)  # fmt: skip
+    return _wrote(identify_table(r), r.files)
+
+
 STUDIES = {
     "observers": _observers,
     "covariance": _covariance,
     "em": _em,
     "calibration": _calibration,
+    "identify": _identify,
 }

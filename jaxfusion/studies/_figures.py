@@ -219,3 +219,31 @@ def calibration_figures(result, out: str) -> list[str]:
     ax.legend(fontsize=8)
     files.append(_plot.save(fig, os.path.join(out, "calibration_payoff.png")))
     return files
+
+
+def identify_figures(result, out: str) -> list[str]:
+    """``identify_loss.png`` (each fit's loss above its final value over the iterations) and
+    ``identify_errors.png`` (TCP error over time on the evaluation record, nominal, identified
+    and true model, one panel per case) of an :class:`~.identify.IdentifyResult`."""
+    cases = result.cases
+    fig, ax = _plot.new_figure()
+    for c in cases:
+        h = np.asarray(c.history, dtype=float)
+        if h.size:
+            ax.semilogy(np.arange(h.size), h - h.min() + 1e-3, marker=".", label=c.name)
+    ax.set_xlabel("iteration (Adam steps, then accepted Newton steps)")
+    ax.set_ylabel("loss − final loss [nats] (+1e-3)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    files = [_plot.save(fig, os.path.join(out, "identify_loss.png"))]
+    fig, axes = _plot.subplots(len(cases), 1, figsize=(8, 2.2 * len(cases) + 0.6), squeeze=False)
+    for ax, c in zip(axes[:, 0], cases, strict=True):
+        for label, style in (("nominal", "-"), ("identified", "-"), ("true", "--")):
+            ax.semilogy(c.t, np.maximum(c.errors[label], 1e-5), style, lw=0.9, label=label)
+        ax.set_title(c.name, fontsize=9)
+        ax.set_ylabel("TCP error [mm]")
+        ax.grid(True, alpha=0.3)
+    axes[0, 0].legend(fontsize=8, loc="upper right")
+    axes[-1, 0].set_xlabel("t [s]")
+    files.append(_plot.save(fig, os.path.join(out, "identify_errors.png")))
+    return files

@@ -187,3 +187,52 @@ def calibration_table(result) -> str:
         "| acc_angle | " + " | ".join(f"{c.residual_dangle_deg:+.3f}" for c in p.calibrated) + " |",
     ]
     return "\n".join(lines)
+
+
+def _fmt_value(v) -> str:
+    a = np.atleast_1d(np.asarray(v, dtype=float))
+    return ", ".join(f"{x:.4g}" for x in a)
+
+
+def _fmt_pm(v, s) -> str:
+    a, b = np.atleast_1d(np.asarray(v, float)), np.atleast_1d(np.asarray(s, float))
+    return ", ".join(f"{x:.4g} ± {y:.2g}" for x, y in zip(a, b, strict=True))
+
+
+def identify_table(result) -> str:
+    """Markdown tables of an :class:`~.identify.IdentifyResult`: parameters, TCP RMSE,
+    sensitivity ranking and identifiability per case."""
+    L = [
+        f"Identification through the EKF (size `{result.size}`): fitted on one record, "
+        "TCP RMSE on another (other path and noise).",
+        "",
+        "| case | parameter | true | nominal | identified ± std |",
+        "|---|---|---|---|---|",
+    ]
+    for c in result.cases:
+        for n in c.names:
+            L.append(f"| {c.name} | {n} | {_fmt_value(c.true[n])} | {_fmt_value(c.nominal[n])} "
+                     f"| {_fmt_pm(c.identified[n], c.std[n])} |")  # fmt: skip
+    L += ["", "| case | TCP RMSE nominal [mm] | identified [mm] | true model [mm] | "
+          "nominal / identified | fit [s] | samples | Newton steps |",
+          "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for c in result.cases:
+        gain = c.rmse_nominal / max(c.rmse_identified, 1e-12)
+        L.append(f"| {c.name} | {c.rmse_nominal:.4f} | {c.rmse_identified:.4f} | "
+                 f"{c.rmse_true:.4f} | {gain:.1f}× | {c.fit_s:.1f} | {c.samples} | "
+                 f"{c.newton_steps} |")  # fmt: skip
+    L += ["", "Sensitivity of the TCP error at the nominal model (relative change of the error "
+          "per relative change of the parameter; payload per kg), largest first:", ""]  # fmt: skip
+    for c in result.cases:
+        top = ", ".join(f"{n} {c.sensitivities[n]:+.3g}" for n in c.ranking[:5])
+        L.append(f"- {c.name}: {top}")
+    L += ["", "Identifiability (data information, scaled: relative for log parameters):", ""]
+    for c in result.cases:
+        rep = c.identifiability
+        txt = f"- {c.name}: condition number {rep.condition:.3g}"
+        if rep.not_identifiable:
+            txt += f"; not identifiable: {', '.join(rep.not_identifiable)}"
+        txt += ("; unresolved: " + "; ".join(rep.unresolved)) if rep.unresolved else \
+            "; every combination resolved"  # fmt: skip
+        L.append(txt)
+    return "\n".join(L)

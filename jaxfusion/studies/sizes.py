@@ -52,3 +52,22 @@ def em_settings(size: str) -> dict:
     if size == "small":
         return {"path": short_path(0.6, 2), "starts": 32, "iters": 15, "steps": 20}
     return {"path": short_path(1.0, 3), "starts": 64, "iters": 40, "steps": 60}
+
+
+def identify_settings(size: str) -> dict:
+    """Records, cases and optimiser sizes of the identification study: the identification
+    path, another path for the evaluation, the Adam steps before the Newton finish."""
+    check_size(size)
+    cases = ("stiffness", "payload", "SIM3", "SIM2 (k, d)", "SIM2 (prior)")
+    ranked = ("k", "d", "fv", "fc", "acc_pos", "acc_angle", "Ic", "payload")
+    if size == "tiny":
+        return {"path": short_path(0.4, 2), "eval_path": short_path(0.3, 3),
+                "cases": ("stiffness",), "candidates": ("k", "d"), "adam_steps": 0,
+                "newton_steps": 8}  # fmt: skip
+    if size == "small":
+        return {"path": short_path(0.4, 2), "eval_path": short_path(0.5, 3),
+                "cases": cases, "candidates": ranked, "adam_steps": 0,
+                "newton_steps": 10}  # fmt: skip
+    return {"path": default_path(), "eval_path": short_path(0.8, 3),
+            "cases": cases, "candidates": ranked, "adam_steps": 100,
+            "newton_steps": 15}  # fmt: skip
