@@ -4,7 +4,9 @@
     jaxfusion study observers --scenario SIM1 [--size tiny|small|full] [--no-timing] --out DIR
     jaxfusion study covariance | em | calibration [--size tiny|small|full] --out DIR
     jaxfusion study em --devices 2      # the starts over 2 devices (CPU: 2 host devices)
-    jaxfusion estimate --data FILE --observer OBS1 --out DIR
+    jaxfusion study identify [--size tiny|small|full] --out DIR
+    jaxfusion estimate --data FILE --observer OBS1 [--robot FILE] --out DIR
+    jaxfusion identify --data FILE --params k,d [--bias] --out DIR   # writes DIR/robot.json
     jaxfusion calibrate --data FILE
     jaxfusion demo [--size tiny|small|full] [--no-timing] --out DIR
 
@@ -70,11 +72,35 @@ def cmd_simulate(args) -> int:
 def cmd_estimate(args) -> int:
     from .studies.estimate import estimate_from_file
 
-    r = estimate_from_file(args.data, args.observer, args.out, bias=args.bias)
+    robot = None
+    if args.robot is not None:
+        from .studies.identify import read_robot
+
+        robot = read_robot(args.robot)
+    r = estimate_from_file(args.data, args.observer, args.out, bias=args.bias, robot=robot)
     line = f"{r.observer} on {r.samples} samples (Ts = {1000 * r.Ts:.3f} ms)"
     if r.rmse_mm is not None:
         line += f": TCP error vs measured rms {r.rmse_mm:.3f} mm, max {r.max_mm:.3f} mm"
     print(line)
+    for f in r.files:
+        print(f"  wrote {f}")
+    return 0
+
+
+def cmd_identify(args) -> int:
+    from .studies.identify import identify_from_file, read_robot
+
+    robot = None if args.robot is None else read_robot(args.robot)
+    r = identify_from_file(args.data, args.params, args.out, bias=args.bias, robot=robot)
+    print(f"identified {', '.join(r.names)} on {r.samples} samples (Ts = {1000 * r.Ts:.3f} ms)")
+    for n in r.names:
+        v = ", ".join(f"{x:.5g}" for x in r.params[n].reshape(-1).tolist())
+        s = ", ".join(f"{x:.2g}" for x in r.std[n].reshape(-1).tolist())
+        print(f"  {n} = [{v}] ± [{s}]")
+    rep = r.fit.identifiability
+    print(f"  condition number {rep.condition:.3g}"
+          + (f"; not identifiable: {', '.join(rep.not_identifiable)}" if rep.not_identifiable
+             else ""))  # fmt: skip
     for f in r.files:
         print(f"  wrote {f}")
     return 0
@@ -177,8 +203,25 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--data", required=True, help="log file (.npz, .csv or .mat)")
     e.add_argument("--observer", default="OBS1", help="OBS1 .. OBS6 (below)" + _DEFAULTS)
     e.add_argument("--bias", action="store_true", help="add bias states to the model")
+    e.add_argument("--robot", default=None, metavar="FILE",
+                   help="robot parameters (robot.json from 'jaxfusion identify'; default: the "
+                   "default robot)")  # fmt: skip
     e.add_argument("--out", default="out/estimate", help="output folder" + _DEFAULTS)
     e.set_defaults(fn=cmd_estimate)
+
+    i = sub.add_parser(
+        "identify",
+        help="identify robot parameters from a recorded log (maximum likelihood through the EKF)",
+        epilog="Parameters: k, k3, d, fv, fc, Jm, m, Ic, acc_pos, acc_angle, acc_bias, payload."
+        "\n\n" + _FORMATS,
+    )
+    i.add_argument("--data", required=True, help="log file (.npz, .csv or .mat)")
+    i.add_argument("--params", default="k,d", help="comma-separated parameters" + _DEFAULTS)
+    i.add_argument("--bias", action="store_true", help="add bias states to the model")
+    i.add_argument("--robot", default=None, metavar="FILE",
+                   help="starting robot (robot.json; default: the default robot)")  # fmt: skip
+    i.add_argument("--out", default="out/identify", help="output folder" + _DEFAULTS)
+    i.set_defaults(fn=cmd_identify)
 
     c = sub.add_parser(
         "calibrate",
@@ -190,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(fn=cmd_calibrate)
 
     st = sub.add_parser("study", help="run one of the seed's studies", epilog=_observers_epilog())
-    st.add_argument("name", help="observers, covariance, em or calibration")
+    st.add_argument("name", help="observers, covariance, em, calibration or identify")
     st.add_argument(
         "--scenario", default="SIM1", help="SIM1, SIM2 or SIM3 (observers study)" + _DEFAULTS
     )

@@ -264,3 +264,128 @@ def identify_study(
     files = write_study(out, ("identify.md", identify_table(res)), ("identify.json", data),
                         lambda: identify_figures(res, out))  # fmt: skip
     return res._replace(files=files)
+
+
+# -- real logs: ``jaxfusion identify`` and the robot file ``jaxfusion estimate --robot`` reads --
+
+ROBOT_FORMAT = "jaxfusion.robot/1"
+
+
+def robot_to_json(robot: TwoLinkFlexible) -> dict:
+    """Every field of ``robot`` as lists, under ``{"format": ROBOT_FORMAT, "fields": ...}``."""
+    import dataclasses
+
+    fields = {f.name: np.asarray(getattr(robot, f.name)).tolist()
+              for f in dataclasses.fields(robot)}  # fmt: skip
+    return {"format": ROBOT_FORMAT, "fields": fields}
+
+
+def read_robot(path: str) -> TwoLinkFlexible:
+    """The robot in a JSON file written by :func:`identify_from_file`: the default robot with
+    the file's fields in place (a file may give only some).
+
+    Raises:
+        ValueError: not such a file, an unknown field or one of the wrong shape (naming the
+            file and the field).
+    """
+    import json
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not a JSON file ({e.msg}, line {e.lineno})") from None
+    if not isinstance(data, dict) or data.get("format") != ROBOT_FORMAT:
+        raise ValueError(f'{path}: not a robot file (needs "format": "{ROBOT_FORMAT}")')
+    fields = data.get("fields")
+    if not isinstance(fields, dict):
+        raise ValueError(f"{path}: 'fields' must be an object")
+    base = TwoLinkFlexible()
+    changes = {}
+    for name, value in fields.items():
+        if not hasattr(base, name) or name in ("reach", "motor_inertia"):
+            raise ValueError(f"{path}: unknown robot field {name!r}")
+        want = np.shape(getattr(base, name))
+        try:
+            a = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: field {name!r} must be numbers") from None
+        if a.shape != want or not np.all(np.isfinite(a)):
+            raise ValueError(f"{path}: field {name!r} must be finite with shape {want}, "
+                             f"got {a.shape}")  # fmt: skip
+        changes[name] = a
+    return base.replace(**changes)
+
+
+class IdentifyFileResult(NamedTuple):
+    """:func:`identify_from_file`'s result: the fitted names, estimates, standard errors,
+    the identified robot, the fit and the files written."""
+
+    names: tuple[str, ...]
+    params: dict
+    std: dict
+    robot: TwoLinkFlexible
+    fit: object
+    samples: int
+    Ts: float
+    files: tuple[str, ...]
+
+
+def identify_from_file(
+    data: str,
+    names,
+    out: str = "out/identify",
+    *,
+    bias: bool = False,
+    robot: TwoLinkFlexible | None = None,
+    method: str = "rk4",
+    newton_steps: int = 15,
+) -> IdentifyFileResult:
+    """Identify ``names`` (see :func:`jaxfusion.models.robot_params`) of ``robot`` (default
+    the default robot) from the log in ``data`` (the ``estimate`` formats) by maximum
+    likelihood through the EKF of model 1; write ``out/robot.json`` (the identified robot,
+    read by ``jaxfusion estimate --robot``) and ``out/identify.md`` (estimates ± standard
+    errors and the identifiability report).
+
+    Raises:
+        ValueError: an unknown parameter name, ``out`` not a writable folder, a malformed
+            log, a log too short for the parameters.
+    """
+    from .. import io as jio
+    from .._files import check_output_dir
+    from ._common import write_json, write_text
+
+    names = tuple(n.strip() for n in names.split(",")) if isinstance(names, str) else tuple(names)
+    robot = TwoLinkFlexible() if robot is None else robot
+    check_output_dir(out, "out")
+    rec = jio.read_log(data)
+    if rec.qa_ref is not None:
+        qa0 = np.asarray(rec.qa_ref[0])
+    else:  # the first sample where both motor angles were measured
+        seen = np.flatnonzero(np.all(np.isfinite(rec.y[:, 0:2]), axis=1))
+        if seen.size == 0:
+            raise ValueError(f"{data}: the columns 'qm1', 'qm2' have no finite sample")
+        qa0 = np.asarray(rec.y[seen[0], 0:2])
+    p0, build = robot_params(robot, names, Ts=rec.Ts, qa0=qa0, bias=bias, method=method)
+    scale = {"payload": 10.0} if "payload" in names else None
+    r = fit(build, p0, rec.y, rec.u, positive=build.positive, scale=scale, steps=0,
+            newton_steps=newton_steps)  # fmt: skip
+    ident = build.robot_of(r.params)
+    os.makedirs(out, exist_ok=True)
+    rj = write_json(os.path.join(out, "robot.json"), robot_to_json(ident))
+    lines = [f"Identified from {data} ({rec.y.shape[0]} samples, Ts = {1000 * rec.Ts:.3f} ms)",
+             "", "| parameter | start | identified ± std |", "|---|---|---|"]  # fmt: skip
+    for n in names:
+        start = ", ".join(f"{v:.4g}" for v in np.atleast_1d(np.asarray(p0[n])))
+        est = ", ".join(f"{v:.4g} ± {s:.2g}" for v, s in zip(np.atleast_1d(np.asarray(r.params[n])),
+                        np.atleast_1d(np.asarray(r.std[n])), strict=True))  # fmt: skip
+        lines.append(f"| {n} | {start} | {est} |")
+    rep = r.identifiability
+    lines += ["", f"Condition number of the scaled information: {rep.condition:.3g}."]
+    if rep.not_identifiable:
+        lines.append(f"Not identifiable from this log: {', '.join(rep.not_identifiable)}.")
+    for u in rep.unresolved:
+        lines.append(f"Unresolved combination: {u}.")
+    md = write_text(os.path.join(out, "identify.md"), "\n".join(lines) + "\n")
+    return IdentifyFileResult(names, r.params, r.std, ident, r, int(rec.y.shape[0]),
+                              float(rec.Ts), (rj, md))  # fmt: skip
