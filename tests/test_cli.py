@@ -28,6 +28,7 @@ SECTIONS = (
     "## 3. Covariances: the COV table",
     "## 4. EM vs gradient optimisation vs Alt. 2",
     "## 5. Accelerometer calibration",
+    "## 6. Identifying the robot model through the filter",
 )
 
 
@@ -66,7 +67,7 @@ def test_demo_report(demo):
     pos = [report.index(s) for s in SECTIONS]
     assert pos == sorted(pos)
     links = re.findall(r"!\[[^]]*\]\(([^)]+)\)", report)
-    assert len(links) == 1 + 3 * 3 + 2 + 2 + 2  # path, 3 per SIM, cov, em, calibration
+    assert len(links) == 1 + 3 * 3 + 2 + 2 + 2 + 2  # path, 3 per SIM, cov, em, calib., identify
     for link in links:
         assert (d / link).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", link
     for md in ("observers/SIM1/observers.md", "covariance/cov_table.md", "em/em.md",

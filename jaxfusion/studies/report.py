@@ -16,6 +16,7 @@ from ._tables import (
     calibration_table,
     covariance_table,
     em_table,
+    identify_table,
     observers_table,
     simulation_summary,
 )
@@ -113,6 +114,62 @@ def _em_discussion(result) -> list[str]:
     return lines
 
 
+def _identify_discussion(result) -> list[str]:
+    lines = []
+    for c in result.cases:
+        gain = c.rmse_nominal / max(c.rmse_identified, 1e-12)
+        lines.append(
+            f"- **{c.name}** (fit of {', '.join(c.names)} on {c.samples} samples, "
+            f"{c.fit_s:.0f} s with compilation): TCP RMSE {c.rmse_identified:.4f} mm identified "
+            f"vs {c.rmse_nominal:.4f} mm nominal ({gain:.1f}× lower) and {c.rmse_true:.4f} mm "
+            "with the true model."
+        )
+        rel = []
+        for n in c.names:
+            x, s = np.atleast_1d(c.identified[n]), np.atleast_1d(c.std[n])
+            for i in range(x.size):
+                r = s[i] / max(abs(x[i]), 1e-12)
+                rel.append((f"{n}[{i}]" if x.size > 1 else n, r))
+        good = [f"{n} ({100 * r:.1f} %)" for n, r in rel if r < 0.05]
+        poor = [f"{n} ({100 * r:.0f} %)" for n, r in rel if r >= 0.05]
+        if good:
+            lines.append(f"  Well identified by this path (relative std): {', '.join(good)}.")
+        if poor:
+            lines.append(f"  Poorly identified (relative std ≥ 5 %): {', '.join(poor)}.")
+        rep = c.identifiability
+        if rep.not_identifiable or rep.unresolved:
+            lines.append(
+                "  The path cannot resolve: "
+                + "; ".join(list(rep.not_identifiable) + list(rep.unresolved))
+                + "."
+            )
+        if c.history.size and c.newton_steps and c.history.size > c.newton_steps:
+            adam = float(c.history[: c.history.size - c.newton_steps].min())
+            lines.append(
+                f"  Adam reached a loss {adam - float(c.history[-1]):.3g} nats above the "
+                f"Newton finish ({c.newton_steps} steps)."
+            )
+    by = {c.name: c for c in result.cases}
+    if "SIM2 (k, d)" in by and "SIM2 (prior)" in by:
+        a, b = by["SIM2 (k, d)"], by["SIM2 (prior)"]
+
+        def where(c):
+            span = c.rmse_nominal - c.rmse_true
+            return 100 * (c.rmse_nominal - c.rmse_identified) / span if span > 0 else 0.0
+
+        lines.append(
+            f"- SIM2, honestly: fitting k, d alone closes {where(a):.0f} % of the gap between "
+            f"the nominal ({a.rmse_nominal:.3f} mm) and the true model ({a.rmse_true:.3f} mm); "
+            f"the unfitted errors (friction, mass, accelerometer mount) bias k and d. The "
+            f"larger set with a prior at datasheet tolerances closes {where(b):.0f} % "
+            f"({b.rmse_nominal / max(b.rmse_identified, 1e-12):.1f}× below the nominal "
+            f"model); the prior keeps the combinations the corner path leaves weak (condition "
+            f"number {b.identifiability.condition:.3g} of the data information) near the "
+            "nominal values instead of letting them trade off."
+        )
+    return lines
+
+
 def _figures(out, files) -> list[str]:
     return [f"![{os.path.basename(f)}]({_rel(out, f)})\n" for f in files if f.endswith(".png")]
 
@@ -130,6 +187,7 @@ def run_demo(out: str, size: str = "small", *, timing: bool = True) -> str:
     from .calibration import calibration_study
     from .covariance import covariance_study
     from .em import em_study
+    from .identify import identify_study
     from .observers import observer_study
     from .simulation import run_simulation
 
@@ -175,6 +233,11 @@ def run_demo(out: str, size: str = "small", *, timing: bool = True) -> str:
     r = calibration_study(size, out=os.path.join(out, "calibration"))
     print(calibration_table(r), flush=True)
     S += [calibration_table(r) + "\n", *_figures(out, r.files)]
+
+    S.append("\n## 6. Identifying the robot model through the filter\n")
+    r = identify_study(size, out=os.path.join(out, "identify"))
+    print(identify_table(r), flush=True)
+    S += [identify_table(r) + "\n", *_figures(out, r.files), *_identify_discussion(r), ""]
 
     S.append(f"\n---\nTotal run time {time.time() - t0:.0f} s.\n")
     return write_text(os.path.join(out, "report.md"), "\n".join(S))  # last: the run is complete
