@@ -26,7 +26,7 @@ def test_stiffness_case_beats_the_nominal_model_tenfold(result):
         err = np.abs(case.identified[n] - case.true[n])
         assert np.all(err < 3 * case.std[n]), (n, case.identified[n], case.true[n], case.std[n])
     assert not case.identifiability.near_singular
-    assert set(case.ranking) == {"k[0]", "k[1]", "d[0]", "d[1]"}
+    assert case.ranking == ()  # tiny ranks nothing (the sensitivities are test_fit's)
 
 
 def test_files_and_table(result):

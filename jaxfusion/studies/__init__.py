@@ -1,9 +1,9 @@
 """The seed's studies as functions returning typed results, with tables and figures apart.
 
 Each study module (``observers``, ``covariance``, ``em``, ``calibration``, ``identify``,
-``simulation``, ``estimate``) computes and returns a NamedTuple; ``_tables`` renders the results as markdown
-and ``_figures`` draws them; ``_common`` holds what the studies share (the observers, the TCP
-error, simulated records, writing files).  No study imports another.
+``simulation``, ``estimate``) computes and returns a NamedTuple; ``_tables`` renders the
+results as markdown and ``_figures`` draws them; ``_common`` holds what the studies share
+(the observers, the TCP error, simulated records, writing files).  No study imports another.
 
 ``STUDIES`` maps the CLI's ``jaxfusion study NAME`` to a runner ``fn(args) -> str`` (the text
 it prints); each runner is a thin wrapper over a study function.

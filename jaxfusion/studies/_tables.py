@@ -225,7 +225,7 @@ def identify_table(result) -> str:
           "per relative change of the parameter; payload per kg), largest first:", ""]  # fmt: skip
     for c in result.cases:
         top = ", ".join(f"{n} {c.sensitivities[n]:+.3g}" for n in c.ranking[:5])
-        L.append(f"- {c.name}: {top}")
+        L.append(f"- {c.name}: {top or 'not computed at this size'}")
     L += ["", "Identifiability (data information, scaled: relative for log parameters):", ""]
     for c in result.cases:
         rep = c.identifiability

@@ -182,19 +182,16 @@ def run_case(spec: CaseSpec, settings: dict, seed: int = 0, progress: bool = Fal
         recs.append(simulate_jit(sc, traj, jax.random.PRNGKey(seed + i)))
     tr, ev = recs
     opts = _model_options(spec)
-    # Every case ranks the same candidates (one compiled program per model set-up); the
-    # payload, zero in the nominal model, is normalised per kilogram.
-    c0, cbuild = robot_params(nom, settings["candidates"], Ts=sc.Ts, qa0=tr.qa_ref[0], **opts)
-    sens = sensitivity(
-        cbuild,
-        c0,
-        tr.y,
-        tr.u,
-        output=TCPOutput(nom),
-        target=tr.tcp,
-        mask=tr.eval_mask,
-        scale={"payload": 1.0} if "payload" in c0 else None,
-    )
+    ranking, sens = (), {}
+    if settings["candidates"]:
+        # Every case ranks the same candidates (one compiled program per model set-up); the
+        # payload, zero in the nominal model, is normalised per kilogram.
+        c0, cb = robot_params(nom, settings["candidates"], Ts=sc.Ts, qa0=tr.qa_ref[0], **opts)
+        scale = {"payload": 1.0} if "payload" in c0 else None
+        s = sensitivity(cb, c0, tr.y, tr.u, output=TCPOutput(nom), target=tr.tcp,
+                        mask=tr.eval_mask, scale=scale)  # fmt: skip
+        ranking = s.ranking
+        sens = dict(zip(s.labels, np.asarray(s.d_error).tolist(), strict=True))
     p0, build = robot_params(nom, spec.names, Ts=sc.Ts, qa0=tr.qa_ref[0], **opts)
     prior = _prior(nom, spec.names) if spec.prior else None
     scale = {"payload": 10.0} if "payload" in spec.names else None
@@ -223,7 +220,6 @@ def run_case(spec: CaseSpec, settings: dict, seed: int = 0, progress: bool = Fal
             f"identified {rmse['identified']:.4f}, true {rmse['true']:.4f} mm",
             flush=True,
         )
-    d_err = np.asarray(sens.d_error)
     return IdentifyCase(
         spec.name, spec.scenario, spec.names, _values(true, spec.names),
         _values(nom, spec.names) if spec.scenario != "payload" else {"payload": np.asarray(0.0)},
@@ -231,7 +227,7 @@ def run_case(spec: CaseSpec, settings: dict, seed: int = 0, progress: bool = Fal
         {k: np.asarray(v) for k, v in r.std.items()},
         rmse["nominal"], rmse["identified"], rmse["true"], errors, np.asarray(ev.t),
         np.asarray(r.history), r.newton_steps, fit_s, int(tr.y.shape[0]), r.identifiability,
-        sens.ranking, dict(zip(sens.labels, d_err.tolist(), strict=True)),
+        ranking, sens,
     )  # fmt: skip
 
 

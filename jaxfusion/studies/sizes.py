@@ -56,14 +56,16 @@ def em_settings(size: str) -> dict:
 
 def identify_settings(size: str) -> dict:
     """Records, cases and optimiser sizes of the identification study: the identification
-    path, another path for the evaluation, the Adam steps before the Newton finish."""
+    path, another path for the evaluation, the parameters the sensitivity ranks (none at
+    ``tiny``), the Adam steps before the Newton finish."""
     check_size(size)
     cases = ("stiffness", "payload", "SIM3", "SIM2 (k, d)", "SIM2 (prior)")
     ranked = ("k", "d", "fv", "fc", "acc_pos", "acc_angle", "Ic", "payload")
-    if size == "tiny":
-        return {"path": short_path(0.4, 2), "eval_path": short_path(0.3, 3),
-                "cases": ("stiffness",), "candidates": ("k", "d"), "adam_steps": 0,
-                "newton_steps": 8}  # fmt: skip
+    if size == "tiny":  # the evaluation path: the same moved 7 cm (same length, one compile)
+        p = short_path(0.4, 2)
+        moved = p._replace(points=p.points + np.array([0.05, -0.05]))
+        return {"path": p, "eval_path": moved, "cases": ("stiffness",), "candidates": (),
+                "adam_steps": 0, "newton_steps": 6}  # fmt: skip
     if size == "small":
         return {"path": short_path(0.4, 2), "eval_path": short_path(0.5, 3),
                 "cases": cases, "candidates": ranked, "adam_steps": 0,
