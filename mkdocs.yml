@@ -23,6 +23,7 @@ nav:
       - notebooks/03_particle_filter.ipynb
       - notebooks/04_covariance_tuning.ipynb
       - notebooks/05_calibration.ipynb
+      - notebooks/06_identification.ipynb
   - Performance:
       - performance.md
       - Benchmark results:

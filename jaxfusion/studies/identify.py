@@ -162,7 +162,9 @@ def _model_options(spec: CaseSpec) -> dict:
     return opts
 
 
-def _rmse(robot, rec, opts):
+def evaluate(robot, rec, opts):
+    """``(e, rmse)``: the EKF TCP error over time [mm] ``(N,)`` and its RMS on the
+    evaluation part, of model 1 of ``robot`` with the model options ``opts`` on ``rec``."""
     from ..filters import ekf
     from ..models import tcp_from_states
 
@@ -213,7 +215,7 @@ def run_case(spec: CaseSpec, settings: dict, seed: int = 0, progress: bool = Fal
     ident = robot_with(nom, r.params)
     errors, rmse = {}, {}
     for label, robot in (("nominal", nom), ("identified", ident), ("true", true)):
-        errors[label], rmse[label] = _rmse(robot, ev, opts)
+        errors[label], rmse[label] = evaluate(robot, ev, opts)
     if progress:
         print(
             f"  {spec.name}: fit {fit_s:.0f} s; TCP RMSE nominal {rmse['nominal']:.4f}, "
