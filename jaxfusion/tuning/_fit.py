@@ -233,7 +233,8 @@ def _hessian(loss, theta, exact: bool, h: float):
 def _newton(loss, theta, steps: int, exact: bool, h: float):
     """Levenberg–Marquardt on the observed information: ``(H + lam D) d = -g`` with ``D`` the
     diagonal of ``H`` (floored), a step kept only when it lowers the loss; ``lam`` shrinks after
-    a success and grows after a failure.  Returns ``(theta, loss, accepted losses, count)``."""
+    a success and grows after a failure.  Returns ``(theta, loss, accepted losses, H)`` with
+    ``H`` the Hessian at ``theta`` when it is already known (else ``None``)."""
     l, g = _value_and_grad(loss, theta)
     l, g = float(l), np.asarray(g)
     lam, losses = 1e-3, []
@@ -263,7 +264,7 @@ def _newton(loss, theta, steps: int, exact: bool, h: float):
             lam *= 10
             if lam > 1e8:
                 break
-    return theta, l, losses
+    return theta, l, losses, H
 
 
 def _combination(v, labels, cut: float = 0.1) -> str:
@@ -487,10 +488,11 @@ def fit(
         )  # fmt: skip
         theta, history = best.theta, np.asarray(hist)
         best_k, stopped = int(best_k), int(stopped)
-    theta, final, newton = _newton(loss, theta, int(newton_steps), exact_hessian, fd_step)
+    theta, final, newton, H = _newton(loss, theta, int(newton_steps), exact_hessian, fd_step)
     history = np.concatenate([history, np.asarray(newton, dtype=float)])
 
-    H = _hessian(loss, theta, exact_hessian, fd_step)
+    if H is None:
+        H = _hessian(loss, theta, exact_hessian, fd_step)
     prior_loss = _FitLoss(build, spec, ys, us, target, mask, output, mean, prec, objective, False)
     Hp = np.asarray(_exact_hessian(prior_loss, theta)) if float(jnp.sum(prec)) > 0 else 0.0
     s = np.asarray(spec.s)
