@@ -12,7 +12,8 @@ nominal, the identified and the true robot.  The cases:
 * ``payload``: 20 kg at the tool the nominal model does not know; fit ``payload``.
 * ``SIM3``: the accelerometer mount and angle off (plus biases); fit ``acc_pos, acc_angle``
   with bias states in the model.
-* ``SIM2 (k, d)``: every SIM2 error, fitting only the stiffness and damping.
+* ``SIM2 (k, d)``: every SIM2 error, fitting only the stiffness and damping (no bias states:
+  on SIM2 they absorb the dynamic model's errors and make the nominal filter worse).
 * ``SIM2 (prior)``: the larger set ``k, d, fv, fc, acc_pos, acc_angle`` with a prior of the
   nominal values at datasheet-like tolerances (20 % on the dynamics, 2 cm and 3° on the mount).
 
@@ -67,8 +68,8 @@ CASES = (
     CaseSpec("stiffness", "stiffness", ("k", "d"), False, SIM_TORQUE_STD, False),
     CaseSpec("payload", "payload", ("payload",), False, SIM_TORQUE_STD, False),
     CaseSpec("SIM3", "SIM3", ("acc_pos", "acc_angle"), True, None, False),
-    CaseSpec("SIM2 (k, d)", "SIM2", ("k", "d"), True, None, False),
-    CaseSpec("SIM2 (prior)", "SIM2", CANDIDATES, True, None, True),
+    CaseSpec("SIM2 (k, d)", "SIM2", ("k", "d"), False, None, False),
+    CaseSpec("SIM2 (prior)", "SIM2", CANDIDATES, False, None, True),
 )
 
 

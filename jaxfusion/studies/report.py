@@ -136,6 +136,17 @@ def _identify_discussion(result) -> list[str]:
             lines.append(f"  Well identified by this path (relative std): {', '.join(good)}.")
         if poor:
             lines.append(f"  Poorly identified (relative std ≥ 5 %): {', '.join(poor)}.")
+        off = []
+        for n in c.names:
+            x, s, t = (np.atleast_1d(v[n]) for v in (c.identified, c.std, c.true))
+            off += [f"{n}[{i}]" if x.size > 1 else n for i in range(x.size)
+                    if abs(x[i] - t[i]) > 3 * s[i]]  # fmt: skip
+        if off:
+            lines.append(
+                f"  More than 3 standard errors from the truth: {', '.join(off)} — the "
+                "standard errors measure the noise, not the unfitted model errors that bias "
+                "these estimates."
+            )
         rep = c.identifiability
         if rep.not_identifiable or rep.unresolved:
             lines.append(
