@@ -226,3 +226,11 @@ def test_robot_params_build_and_payload():
     np.testing.assert_allclose(rp.m[0], robot.m[0])
     rw = robot_with(robot, {"payload": jnp.asarray(p)})
     np.testing.assert_allclose(rw.Ic, rp.Ic)
+    # "Q": the torque block of the process noise; the bias-state block stays.
+    q0, qb = robot_params(robot, ["Q"], Ts=5e-4, bias=True)
+    ref = jf.models.nonlinear(robot, 5e-4, bias=True)
+    np.testing.assert_allclose(q0["Q"], jnp.diag(ref.Q)[:4])
+    got = qb({"Q": jnp.array([1.0, 2.0, 3.0, 4.0])}).Q
+    np.testing.assert_allclose(jnp.diag(got), jnp.concatenate([jnp.arange(1.0, 5.0),
+                                                               jnp.diag(ref.Q)[4:]]))  # fmt: skip
+    assert qb.positive == ("Q",)

@@ -9,7 +9,10 @@ the compiled optimiser.
 
 ``"payload"`` is a point mass ``p`` [kg] at the TCP added to link 2 (start 0): the link's mass
 becomes ``m_2 + p``, its centre of mass moves to ``(m_2 l_{c2} + p l_2) / (m_2 + p)`` and its
-inertia about the new centre of mass follows from the parallel-axis theorem.
+inertia about the new centre of mass follows from the parallel-axis theorem.  ``"Q"`` is the
+diagonal ``(4,)`` of the torque-disturbance covariance (the process noise of model 1 without
+its bias-state block), a nuisance parameter worth fitting with the physical ones on a real log,
+where the noise level is not known.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from ._nonlinear import nonlinear
 ROBOT_PARAMS = {
     "k": True, "k3": True, "d": True, "fv": True, "fc": True, "Jm": True, "m": True,
     "Ic": True, "acc_pos": False, "acc_angle": False, "acc_bias": False, "payload": False,
+    "Q": True,
 }  # fmt: skip
 
 
@@ -78,14 +82,17 @@ class RobotBuild(eqx.Module):
         return tuple(n for n in self.names if ROBOT_PARAMS[n])
 
     def robot_of(self, params: dict) -> TwoLinkFlexible:
-        """The robot with ``params`` in place (e.g. ``fit``'s result)."""
-        return robot_with(self.robot, params)
+        """The robot with ``params`` in place (e.g. ``fit``'s result; ``"Q"`` is ignored)."""
+        return robot_with(self.robot, {k: v for k, v in params.items() if k != "Q"})
 
     def __call__(self, params: dict) -> NonlinearGaussianSSM:
         model = nonlinear(self.robot_of(params), self.Ts, self.bias, qa0=self.qa0,
                           **dict(self.options))  # fmt: skip
         if self.Q is not None:
             model = eqx.tree_at(lambda m: m.Q, model, self.Q)
+        if "Q" in params:  # the torque block; the bias-state block stays
+            q = jnp.concatenate([params["Q"], jnp.diag(model.Q)[4:]])
+            model = eqx.tree_at(lambda m: m.Q, model, jnp.diag(q))
         if self.R is not None:
             model = eqx.tree_at(lambda m: m.R, model, self.R)
         return model
@@ -111,13 +118,14 @@ def robot_params(
     Args:
         robot: the (nominal) robot; its values of ``names`` are the start.
         names: a subset of ``k, k3, d, fv, fc, Jm, m, Ic, acc_pos, acc_angle, acc_bias,
-            payload`` (see :data:`ROBOT_PARAMS`).
+            payload, Q`` (see :data:`ROBOT_PARAMS` and the module doc).
         Ts, bias, qa0, method, substeps, torque_std, qm_std, acc_std: as for
             :func:`~jaxfusion.models.nonlinear`.
         Q, R: optional noise covariances replacing the builder's.
 
     Returns:
-        ``(params0, build)``: ``params0`` a dict of arrays (``payload`` starts at 0), and a
+        ``(params0, build)``: ``params0`` a dict of arrays (``payload`` starts at 0, ``Q`` at
+        the model's torque-noise variances), and a
         :class:`RobotBuild` (``build.positive`` lists the names to fit in log space,
         ``build.robot_of(params)`` gives the robot).
 
@@ -134,9 +142,6 @@ def robot_params(
         raise ValueError(f"names must not repeat a parameter, got {list(names)}")
     C.check_common(Ts, method, ("euler", "rk4"), substeps)
     dt = robot.l.dtype
-    params0 = {
-        n: jnp.zeros((), dt) if n == "payload" else jnp.asarray(getattr(robot, n)) for n in names
-    }
     options = (("method", method), ("substeps", int(substeps)),
                ("torque_std", tuple(float(v) for v in as_array("torque_std", torque_std,
                                                                 shape=(4,)).tolist())),
@@ -144,4 +149,13 @@ def robot_params(
     qa0 = as_array("qa0", qa0, shape=(2,)).astype(dt)
     Q = None if Q is None else jnp.asarray(Q, dt)
     R = None if R is None else jnp.asarray(R, dt)
-    return params0, RobotBuild(robot, qa0, Q, R, names, float(Ts), bool(bias), options)
+    build = RobotBuild(robot, qa0, Q, R, names, float(Ts), bool(bias), options)
+    params0 = {}
+    for n in names:
+        if n == "payload":
+            params0[n] = jnp.zeros((), dt)
+        elif n == "Q":
+            params0[n] = jnp.diag(build({}).Q)[:4]
+        else:
+            params0[n] = jnp.asarray(getattr(robot, n))
+    return params0, build
