@@ -6,7 +6,7 @@
     jaxfusion study em --devices 2      # the starts over 2 devices (CPU: 2 host devices)
     jaxfusion study identify [--size tiny|small|full] --out DIR
     jaxfusion estimate --data FILE --observer OBS1 [--robot FILE] --out DIR
-    jaxfusion identify --data FILE --params k,d [--bias] --out DIR   # writes DIR/robot.json
+    jaxfusion identify --data FILE --params k,d,Q [--bias] --out DIR  # writes DIR/robot.json
     jaxfusion calibrate --data FILE
     jaxfusion demo [--size tiny|small|full] [--no-timing] --out DIR
 
@@ -101,6 +101,8 @@ def cmd_identify(args) -> int:
     print(f"  condition number {rep.condition:.3g}"
           + (f"; not identifiable: {', '.join(rep.not_identifiable)}" if rep.not_identifiable
              else ""))  # fmt: skip
+    for u in rep.unresolved:
+        print(f"  unresolved: {u}")
     for f in r.files:
         print(f"  wrote {f}")
     return 0
@@ -212,11 +214,14 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser(
         "identify",
         help="identify robot parameters from a recorded log (maximum likelihood through the EKF)",
-        epilog="Parameters: k, k3, d, fv, fc, Jm, m, Ic, acc_pos, acc_angle, acc_bias, payload."
+        epilog="Parameters: k, k3, d, fv, fc, Jm, m, Ic, acc_pos, acc_angle, acc_bias, payload,"
+        " Q."
         "\n\n" + _FORMATS,
     )
     i.add_argument("--data", required=True, help="log file (.npz, .csv or .mat)")
-    i.add_argument("--params", default="k,d", help="comma-separated parameters" + _DEFAULTS)
+    i.add_argument("--params", default="k,d,Q",
+                   help="comma-separated parameters; Q: the torque-noise variances, fitted "
+                   "with the physical ones" + _DEFAULTS)  # fmt: skip
     i.add_argument("--bias", action="store_true", help="add bias states to the model")
     i.add_argument("--robot", default=None, metavar="FILE",
                    help="starting robot (robot.json; default: the default robot)")  # fmt: skip

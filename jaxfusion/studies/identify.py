@@ -340,9 +340,11 @@ def identify_from_file(
     method: str = "rk4",
     newton_steps: int = 15,
 ) -> IdentifyFileResult:
-    """Identify ``names`` (see :func:`jaxfusion.models.robot_params`) of ``robot`` (default
-    the default robot) from the log in ``data`` (the ``estimate`` formats) by maximum
-    likelihood through the EKF of model 1; write ``out/robot.json`` (the identified robot,
+    """Identify ``names`` (see :func:`jaxfusion.models.robot_params`; include ``"Q"`` unless
+    the torque-noise level is known: with the builder's default noise the likelihood of a
+    real log can favour a wrong stiffness) of ``robot`` (default the default robot) from the
+    log in ``data`` (the ``estimate`` formats) by maximum likelihood through the EKF of
+    model 1; write ``out/robot.json`` (the identified robot,
     read by ``jaxfusion estimate --robot``) and ``out/identify.md`` (estimates ± standard
     errors and the identifiability report).
 
@@ -368,7 +370,7 @@ def identify_from_file(
     p0, build = robot_params(robot, names, Ts=rec.Ts, qa0=qa0, bias=bias, method=method)
     scale = {"payload": 10.0} if "payload" in names else None
     r = fit(build, p0, rec.y, rec.u, positive=build.positive, scale=scale, steps=0,
-            newton_steps=newton_steps)  # fmt: skip
+            newton_steps=newton_steps, warn=False)  # fmt: skip
     ident = build.robot_of(r.params)
     os.makedirs(out, exist_ok=True)
     rj = write_json(os.path.join(out, "robot.json"), robot_to_json(ident))
