@@ -82,6 +82,10 @@ def test_every_observer_beats_the_baseline_on_sim1(result):
     # Model 1 with no model error: the EKF is far better still, the smoother better than it.
     assert rows["OBS1", False].rmse_mm < 0.02 * base
     assert rows["OBS2", False].rmse_mm <= rows["OBS1", False].rmse_mm
+    # Beyond the seed: at 0.5 ms the model is nearly linear over a step, so the UKF is the EKF
+    # and the IEKS's relinearisation changes the EKS's estimate little.
+    assert rows["UKF", False].rmse_mm == pytest.approx(rows["OBS1", False].rmse_mm, rel=0.05)
+    assert rows["IEKS", False].rmse_mm <= 1.05 * rows["OBS2", False].rmse_mm
 
 
 def test_bias_rows_against_the_baseline_and_the_rows_without(result):
@@ -115,7 +119,7 @@ def test_table_json_and_figures(result):
     cells = {}
     for line in table.splitlines():
         c = [x.strip() for x in line.strip("|").split("|")]
-        if line.startswith("| OBS"):
+        if c[0] in {s.name for s in OBSERVERS}:
             cells[c[0], c[2] == "yes"] = c
         if line.startswith("| baseline"):
             assert float(c[3]) == pytest.approx(r.baseline_rmse_mm, abs=5e-4)
