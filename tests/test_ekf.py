@@ -347,13 +347,14 @@ def _sym_dirs(n):
     return dirs
 
 
-def _check_grad_fd(model, ys, us, names, eps=1e-6, tol=1e-6):
+def _check_grad_fd(model, ys, us, names, eps=1e-6, tol=1e-6, **kw):
     """jax.grad of the log-likelihood w.r.t. the named covariances vs central differences
-    along every symmetric direction (one compiled gradient for all of them)."""
+    along every symmetric direction (one compiled gradient for all of them); ``kw`` go to
+    :func:`ekf` (``square_root=True``, say)."""
 
     def ll(mats):
         m = eqx.tree_at(lambda m: [getattr(m, n) for n in names], model, list(mats))
-        return ekf(m, ys, us).log_likelihood
+        return ekf(m, ys, us, **kw).log_likelihood
 
     M0 = [jnp.asarray(getattr(model, n)) for n in names]
     grads = jax.grad(ll)(M0)

@@ -2,12 +2,11 @@
 and the NumPy Kalman filter, ``tria`` against NumPy's Cholesky factor of ``A A^T``, and
 gradients against central finite differences (float64, see conftest)."""
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_ekf import _spd, _sym_dirs, linear_problem, numpy_kf, pendulum_problem
+from test_ekf import _check_grad_fd, _spd, linear_problem, numpy_kf, pendulum_problem
 from test_fast_path import _events_executed
 
 import jaxfusion as jf
@@ -117,22 +116,7 @@ def test_grad_loglik_square_root_matches_finite_differences():
     model, ys, us = pendulum_problem(seed=1)
     ys = ys.copy()
     ys[5, 0] = np.nan
-    names = ["Q", "R", "P0"]
-
-    def ll(mats):
-        m = eqx.tree_at(lambda m: [getattr(m, n) for n in names], model, list(mats))
-        return jf.ekf(m, ys, us, square_root=True).log_likelihood
-
-    M0 = [jnp.asarray(getattr(model, n)) for n in names]
-    grads = jax.grad(ll)(M0)
-    eps = 1e-6
-    for i, name in enumerate(names):
-        for E in _sym_dirs(M0[i].shape[0]):
-            plus = [M + eps * E if j == i else M for j, M in enumerate(M0)]
-            minus = [M - eps * E if j == i else M for j, M in enumerate(M0)]
-            fd = (float(ll(plus)) - float(ll(minus))) / (2 * eps)
-            ad = float(np.sum(np.asarray(grads[i]) * E))
-            assert abs(ad - fd) <= 1e-6 * max(1.0, abs(fd)), (name, ad, fd)
+    _check_grad_fd(model, ys, us, ["Q", "R", "P0"], square_root=True)
 
 
 def test_vmap_over_records_equals_one_at_a_time():

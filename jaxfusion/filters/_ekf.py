@@ -91,14 +91,21 @@ def _step(
     Qx = process_cov(model.G, m_f, model.Q, 1.0 if q_scale is None else q_scale)  # G Q G^T at m_f
     m_p, P_p, F = predict(m_f, P_f, model.f, u, Qx)
     P_f = _symmetrise(P_f)
+    new, outs = _advance(state, dtype, m_p, P_p, ll, m_f, P_f)
+    return new, (outs + (F.astype(dtype),) if keep_F else outs)
+
+
+def _advance(state: EKFState, dtype, m_p, P_p, ll, m_f, P_f):
+    """The next carry (prior ``m_p, P_p`` of the next sample, ``ll`` added) and the step's
+    outputs ``(m_{k|k}, P_{k|k}, m_{k|k-1}, P_{k|k-1})``, cast to the working dtype (a model
+    function may compute in a wider one).  Shared with the sigma-point step."""
     new = EKFState(
         m_p.astype(dtype),
         P_p.astype(dtype),
         state.log_likelihood + ll.astype(dtype),
         state.step + 1,
     )
-    outs = (m_f.astype(dtype), P_f.astype(dtype), state.mean, state.cov)
-    return new, (outs + (F.astype(dtype),) if keep_F else outs)
+    return new, (m_f.astype(dtype), P_f.astype(dtype), state.mean, state.cov)
 
 
 def _init(model: NonlinearGaussianSSM) -> EKFState:

@@ -59,7 +59,7 @@ from .._types import Array, Float
 from ..ssm import FilterResult, NonlinearGaussianSSM, SmootherResult
 from . import _batched as bl
 from ._core import _LOG_2PI, _symmetrise, linear_gaussian_update, process_cov
-from ._ekf import EKFState, _forward, _init, _step_args
+from ._ekf import EKFState, _advance, _forward, _init, _step_args
 from ._eks import _smooth
 from ._inputs import check_model, check_output_shapes, prepare, working_dtype
 from ._sigma_rules import (
@@ -123,14 +123,7 @@ def _step(points, model, state: EKFState, inputs, keep_F: bool = False):
     m_f, P_f, ll = _update(points, state.mean, state.cov, y, model.h, u, R)
     Qx = process_cov(model.G, m_f, model.Q, 1.0 if q_scale is None else q_scale)
     m_p, P_p, F, Omega = _predict(points, m_f, P_f, model.f, u, Qx, keep_F)
-    # Cast as the EKF does: a model function may compute in a wider dtype.
-    new = EKFState(
-        m_p.astype(dtype),
-        P_p.astype(dtype),
-        state.log_likelihood + ll.astype(dtype),
-        state.step + 1,
-    )
-    outs = (m_f.astype(dtype), P_f.astype(dtype), state.mean, state.cov)
+    new, outs = _advance(state, dtype, m_p, P_p, ll, m_f, P_f)
     return new, (outs + ((F, Omega),) if keep_F else outs)
 
 
@@ -212,13 +205,7 @@ def _sqrt_step(points, model, state: EKFState, inputs):
     R = model.R if R is None else R
     m_f, L_f, ll = _sqrt_update(points, B, state.mean, state.cov, y, model.h, u, R)
     m_p, L_p = _sqrt_predict(points, B, m_f, L_f, model.f, u, _noise_factor(model, m_f, q_scale))
-    new = EKFState(
-        m_p.astype(dtype),
-        L_p.astype(dtype),
-        state.log_likelihood + ll.astype(dtype),
-        state.step + 1,
-    )
-    return new, (m_f.astype(dtype), L_f.astype(dtype), state.mean, state.cov)
+    return _advance(state, dtype, m_p, L_p, ll, m_f, L_f)
 
 
 def _sqrt_smooth(model, points, fr, us, q_scale) -> tuple:
