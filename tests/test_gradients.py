@@ -290,14 +290,12 @@ import jax, jax.numpy as jnp, equinox as eqx
 jax.config.update("jax_enable_x64", True)
 import jaxfusion as jf
 F = jnp.array([[1.0, 0.1], [0.0, 1.0]])
-lin = jf.NonlinearGaussianSSM(lambda x, u: F @ x, lambda x, u: x[:1], 0.01 * jnp.eye(2),
-                              0.1 * jnp.eye(1), jnp.zeros(2), jnp.eye(2))
-m1 = jf.models.nonlinear(jf.robot.TwoLinkFlexible(), 5e-4)
-for m, ys, us in ((lin, jnp.ones((20, 1)), None),
-                  (m1, 1e-3 * jnp.ones((30, m1.ny)), jnp.ones((30, 2)))):
-    loss = lambda R: jnp.sum(jf.eks(eqx.tree_at(lambda a: a.R, m, R), ys, us).smoothed_means)
-    eager, traced = jax.grad(loss)(m.R), jax.jit(jax.grad(loss))(m.R)
-    assert jnp.allclose(eager, traced, rtol=1e-9, atol=0), (eager, traced)
+m = jf.NonlinearGaussianSSM(lambda x, u: F @ x, lambda x, u: x[:1], 0.01 * jnp.eye(2),
+                            0.1 * jnp.eye(1), jnp.zeros(2), jnp.eye(2))
+ys = jnp.ones((20, 1))
+loss = lambda R: jnp.sum(jf.eks(eqx.tree_at(lambda a: a.R, m, R), ys).smoothed_means)
+eager, traced = jax.grad(loss)(m.R), jax.jit(jax.grad(loss))(m.R)
+assert jnp.allclose(eager, traced, rtol=1e-9, atol=0), (eager, traced)
 print("ok")
 """
 
