@@ -48,7 +48,7 @@ log-likelihood are those of the plain linearisation there.
 ``T(x, theta)`` one pass (``theta``: every array of the model and the data) and ``x*`` the
 trajectory after passes 1 .. ``num_iter - 1``, the result is one more, differentiable pass
 ``T(x*, theta)``, and ``x*`` is given the derivative of the fixed point,
-``dx*/dtheta = (I - dT/dx)^{-1} dT/dtheta`` (``jax.lax.custom_root``); the linear system is
+``dx*/dtheta = (I - dT/dx)^{-1} dT/dtheta`` (a ``jax.custom_jvp``); the linear system is
 solved by its Neumann series, ``w <- (dT/dx) w + b`` (transposed in reverse mode), the
 iterations' contraction, until it stops changing (at most :data:`_NEUMANN_MAX` terms).  Memory
 and cost do not grow with ``num_iter``.  The derivative is that of the fixed point: exact at
@@ -115,18 +115,36 @@ def _neumann(matvec, b):
 def _fixed_point(T, T_iterate, x0, iters):
     """``iters`` (an integer, may be traced) applications of ``T_iterate`` from ``x0``,
     differentiated as the fixed point ``x = T(x)`` (``T_iterate`` must have the same fixed
-    points, e.g. a damped ``T``)."""
+    points, e.g. a damped ``T``).
 
-    def solve(_, x):
-        return jax.lax.fori_loop(0, iters, lambda i, x: T_iterate(x), x)
+    A ``custom_jvp`` rather than ``jax.lax.custom_root``: the latter traces the linearisation
+    and transposition of ``T`` whenever it is called, so a plain forward run of the smoother
+    paid for its derivative's tracing too; here the rule is traced only when differentiated."""
+    x0 = jax.lax.stop_gradient(x0)
+    T_c, consts = jax.closure_convert(T, x0)
+    Ti_c, iconsts = (T_c, consts) if T_iterate is T else jax.closure_convert(T_iterate, x0)
+    return _iterate(T_c, Ti_c, iters, x0, consts, iconsts)
 
-    def tangent_solve(g, b):
-        return jax.lax.custom_linear_solve(g, b, _neumann, _neumann)
 
-    def residual(x):
-        return jax.tree_util.tree_map(jnp.subtract, T(x), x)
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _iterate(T_c, Ti_c, iters, x0, consts, iconsts):
+    return jax.lax.fori_loop(0, iters, lambda i, x: Ti_c(x, *iconsts), x0)
 
-    return jax.lax.custom_root(residual, jax.lax.stop_gradient(x0), solve, tangent_solve)
+
+@_iterate.defjvp
+def _iterate_jvp(T_c, Ti_c, primals, tangents):
+    # The implicit-function theorem at x = T(x, c): (dT/dx - I) dx = -(dT/dc) dc.
+    iters, x0, consts, iconsts = primals
+    dconsts = tangents[2]
+    x = _iterate(T_c, Ti_c, iters, x0, consts, iconsts)
+    b = jax.jvp(lambda *c: T_c(x, *c), tuple(consts), tuple(dconsts))[1]
+
+    def matvec(w):
+        Jw = jax.jvp(lambda x: T_c(x, *consts), (x,), (w,))[1]
+        return jax.tree_util.tree_map(jnp.subtract, Jw, w)
+
+    minus_b = jax.tree_util.tree_map(jnp.negative, b)
+    return x, jax.lax.custom_linear_solve(matvec, minus_b, _neumann, _neumann)
 
 
 # ---------------------------------------------------------------------------------------
