@@ -8,7 +8,8 @@ directory (kept), or to an empty string to turn the cache off.
 
 Scheduling over the pytest-xdist workers (``make test``: ``--dist loadgroup
 --no-loadscope-reorder``): the tests of a module form one group, run by one worker (so a
-module-scoped fixture is computed once), except the notebooks, one group each; and the longest
+module-scoped fixture is computed once), except the notebooks, one group each, and the study
+modules, which join test_cli.py's group (``_WITH_THE_DEMO``); and the longest
 groups are sent first, so that no long group starts last while the other worker has nothing
 left to do (measured: with ``--dist loadfile`` the five notebooks, ~5-7 min together, ran
 last on one worker).
@@ -49,29 +50,48 @@ if os.environ["JAX_COMPILATION_CACHE_DIR"]:  # also if a plugin imported JAX bef
 # Longest first (one run on the 2-core VM, compilation included; the rest follow in collection
 # order).  Matched against the test id.
 _LONGEST_FIRST = (
-    "test_cli.py",
+    "test_cli.py",  # with the study modules (_WITH_THE_DEMO)
+    "07_sigma_point_and_iterated.ipynb",
+    "06_identification.ipynb",
     "03_particle_filter.ipynb",
-    "test_observer_study.py",
     "02_observers.ipynb",
     "04_covariance_tuning.ipynb",
-    "test_covariance_study.py",
-    "test_em_study.py",
+    "test_gradients.py",
     "test_particle_online.py",
     "test_particle.py",
+    "test_fast_path.py",
+    "test_iterated.py",
     "test_tuning.py",
-    "test_calibration_study.py",
     "05_calibration.ipynb",
     "01_robot_and_simulation.ipynb",
 )
 
 
+# The study modules that recompute a study of the demo at the same size join test_cli.py's
+# group: run in the worker process right after its demo fixture, they reuse the programs it
+# traced and compiled (in memory: JAX's caches), instead of compiling them once more beside it.
+_WITH_THE_DEMO = (
+    "test_calibration_study.py",
+    "test_covariance_study.py",
+    "test_em_study.py",
+    "test_identify_study.py",
+    "test_observer_study.py",
+)
+
+
 def _group(item) -> str:
     module = item.nodeid.split("::")[0]
-    return item.nodeid if module.endswith("test_notebooks.py") else module
+    if module.endswith("test_notebooks.py"):
+        return item.nodeid
+    return "tests/test_cli.py" if module.endswith(_WITH_THE_DEMO) else module
 
 
-def _rank(item) -> int:
-    return next((i for i, k in enumerate(_LONGEST_FIRST) if k in item.nodeid), len(_LONGEST_FIRST))
+def _rank(item) -> tuple[int, int]:
+    """Sort key: the group's place in ``_LONGEST_FIRST``, then test_cli.py's own tests first
+    within its group (the demo fixture compiles what the others reuse)."""
+    group = _group(item)
+    rank = next((i for i, k in enumerate(_LONGEST_FIRST) if k in group), len(_LONGEST_FIRST))
+    return rank, 0 if item.nodeid.split("::")[0].endswith("test_cli.py") else 1
 
 
 def pytest_configure(config):

@@ -22,7 +22,7 @@ OBS1 = [s for s in OBSERVERS if s.name == "OBS1"]
 def result(tmp_path_factory):
     out = tmp_path_factory.mktemp("obs")
     r = observer_study(
-        "SIM1", out=str(out), path=observer_path("tiny"), num_particles=100, timing=False,
+        "SIM1", out=str(out), path=observer_path("tiny"), timing=False,
         progress=False,
     )  # fmt: skip
     return r, out
