@@ -1,11 +1,13 @@
 """Custom batching rules that choose, under ``vmap``, a different program from the single
 instance's: :func:`batch_specialised` and :func:`one_at_a_time`.  Public JAX API only
-(``jax.custom_batching``, ``jax.lax.platform_dependent``).
+(``jax.custom_batching``; the platform choice: :mod:`._platform`).
 """
 
 from __future__ import annotations
 
 import jax
+
+from ._platform import by_platform
 
 __all__ = ["batch_specialised", "one_at_a_time"]
 
@@ -80,7 +82,7 @@ def one_at_a_time(fn):
         def vmapped(*batch_leaves):
             return jax.vmap(lambda *b: call(list(b)))(*batch_leaves)
 
-        out = jax.lax.platform_dependent(*batched, cpu=looped, default=vmapped)
+        out = by_platform(*batched, cpu=looped, default=vmapped)
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     return _with_derivatives_of(by_instance, fn)

@@ -25,6 +25,8 @@ import math
 import jax
 import jax.numpy as jnp
 
+from ._platform import by_platform
+
 __all__ = ["log_many", "materialise", "sincos"]
 
 
@@ -42,7 +44,7 @@ def _through_conditional(x, key):
 
 
 def _batched(x, key):
-    return jax.lax.platform_dependent(x, key, cpu=_through_conditional, default=lambda v, k: v)
+    return by_platform(x, key, cpu=_through_conditional, default=lambda v, k: v)
 
 
 @jax.custom_batching.custom_vmap
@@ -149,7 +151,7 @@ def _sincos_values(a, batched: bool):
     """``stack([sin a, cos a])``: the polynomial path for many float64 angles on CPU, else the
     library functions (materialised when ``batched``, as :func:`materialise` does)."""
     if a.dtype == jnp.float64 and a.size >= _POLY_MIN_SIZE:
-        return jax.lax.platform_dependent(a, cpu=_sincos_many_cpu, default=_sincos_library)
+        return by_platform(a, cpu=_sincos_many_cpu, default=_sincos_library)
     out = _sincos_library(a)
     return _batched(out, a) if batched and a.size > 0 else out
 
@@ -242,7 +244,7 @@ def log_many(x: jax.Array) -> jax.Array:
             there is no batching rule; the particle filter calls it on whole arrays).
     """
     if x.dtype == jnp.float64 and x.size >= _POLY_MIN_SIZE:
-        return jax.lax.platform_dependent(x, cpu=_log_many_cpu, default=jnp.log)
+        return by_platform(x, cpu=_log_many_cpu, default=jnp.log)
     return jnp.log(x)
 
 

@@ -12,7 +12,7 @@ PACKAGE = pathlib.Path(__file__).parent.parent / "jaxfusion"
 # leaf modules below).  robot <- sim, robot <- models <- filters <- tuning <- studies <- cli.
 LEAVES = {
     "_types", "_checks", "_columns", "_files", "_linalg", "_vectorised", "_batching",
-    "_monte_carlo", "ssm",
+    "_monte_carlo", "_platform", "ssm",
 }  # fmt: skip
 ALLOWED = {
     "robot": set(),

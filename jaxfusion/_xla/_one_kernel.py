@@ -37,6 +37,7 @@ import math
 import jax
 
 from .._batching import batch_specialised
+from .._platform import by_platform
 from . import _switch
 
 __all__ = ["LARGE_REDUCTION", "one_kernel"]
@@ -268,7 +269,7 @@ def _kernel_call(flat_fn, inputs):
         return _leave_p.bind(*out, strict=True) if out else out
 
     def unbatched(*xs):
-        return jax.lax.platform_dependent(*xs, cpu=cpu, default=plain)
+        return by_platform(*xs, cpu=cpu, default=plain)
 
     # Batched, the operations are as wide as the batch and their dispatch no longer
     # dominates, and the legacy emitter vectorises them worse than the fusion emitters: no
