@@ -84,12 +84,39 @@ def _setup(data: str, n: int):
     return problems, ys, us
 
 
+def _compiled(fn, arg):
+    """``jax.jit(fn)`` compiled for ``arg``, and the seconds: ``compile_s`` (trace + lower +
+    compile, as ``_util.compile_timed``), of which ``trace_s`` (JAX's Python work: the
+    derivative's jaxpr) and ``xla_compile_s``."""
+    import jax
+
+    t0 = time.perf_counter()
+    traced = jax.jit(fn).trace(arg)
+    t1 = time.perf_counter()
+    lowered = traced.lower()
+    t2 = time.perf_counter()
+    compiled = lowered.compile()
+    t3 = time.perf_counter()
+    return compiled, {"compile_s": t3 - t0, "trace_s": t1 - t0, "xla_compile_s": t3 - t2}
+
+
+def _flops(compiled) -> float | None:
+    """XLA's count of floating-point operations of the program (its cost analysis; a loop body
+    counted once, so per filter step here).  Read from the ordinary program (fast path off):
+    the one-kernel call is opaque to it."""
+    try:
+        ca = compiled.cost_analysis()
+        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+        return float(ca["flops"])
+    except Exception:  # noqa: BLE001 - an optional column
+        return None
+
+
 def worker_jaxfusion(data: str) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
-    from _util import compile_timed
 
     import jaxfusion as jf
     from jaxfusion import _xla
@@ -110,8 +137,12 @@ def worker_jaxfusion(data: str) -> dict:
             "hessian_k": (jax.hessian(of_k), p0["k"]),
         }
         for name, (fn, arg) in cases.items():
-            c, comp = compile_timed(fn, arg)
-            rows[f"{label}_{name}"] = {"compile_s": comp, **_per_step(_timing(c, arg), N)}
+            c, seconds = _compiled(fn, arg)
+            rows[f"{label}_{name}"] = {
+                **seconds,
+                "flops_per_step": _flops(c),
+                **_per_step(_timing(c, arg), N),
+            }
         rows[f"{label}_grad_Q"]["value"] = [float(v) for v in jax.jit(jax.grad(of_Q))(p0["Q"])[0]]
     return {"rows": rows, "fast_path": _xla.fast_path_status(), "jax": jax.__version__}
 
@@ -243,6 +274,11 @@ def main() -> None:
                 r = res["rows"][f"{label}_{key}"]
                 row = {"model": model, "what": what, "impl": impl, "us": us(r)}
                 row.update(x_forward=us(r) / fwd, compile_s=r["compile_s"])
+                row.update(trace_s=r.get("trace_s"), xla_compile_s=r.get("xla_compile_s"))
+                if impl != "jaxfusion":  # the ordinary program: XLA's operation count
+                    f0 = res["rows"][f"{label}_forward"].get("flops_per_step")
+                    f = r.get("flops_per_step")
+                    row["flops_x_forward"] = f / f0 if f and f0 else None
                 if label == "plain" and key == "grad_Q" and impl == "jaxfusion":
                     row["x_dynamax"] = us(dx["rows"]["plain_grad_Q"]) / us(r)
                 rows.append(row)
@@ -282,11 +318,29 @@ def main() -> None:
         for r in long
     )
     check_lines = "\n".join(f"| {c} | {'yes' if ok else 'no'} |" for c, ok in checks)
+    fl = {
+        r["what"]: r.get("flops_x_forward")
+        for r in rows
+        if r["impl"].endswith("path off") and r["model"].startswith("model 1")
+    }
+    fl = {k: fl.get(names[k]) for k in ("jvp_k", "jacfwd_k", "grad_Q")}
+    bound = (
+        "n/a (no cost analysis)"
+        if None in fl.values()
+        else f"in XLA's count the model-1 `jacfwd` with 2 tangents does {fl['jacfwd_k']:.2f}x the "
+        f"forward's floating-point operations per step (the `jvp` {fl['jvp_k']:.2f}x, `grad` "
+        f"{fl['grad_Q']:.2f}x): the 3x target is below the arithmetic itself (the tangent of a "
+        "product of matrices is two products, of a Cholesky factor two triangular solves)"
+    )
     notes = f"""One process per configuration, pinned to one core (`_util.one_core`).
 SIM1 record (`filters.make_data`), N = {N} samples, float64.  *µs / step*: minimum CPU time of
 the process over {7} runs after compilation and a warm-up, divided by N; *x forward*: against the
 same implementation's forward log-likelihood; *compile*: trace + lower + compile of that one
-function.  Fast path: {jfx["fast_path"]} (the *fast path off* rows: `JAXFUSION_ONE_KERNEL=0`).
+function (one core, as the timings), *of which tracing* (JAX's Python work: the derivative's
+jaxpr) and *XLA compile*; *flops x forward*: XLA's count of
+floating-point operations per step (its cost analysis of the ordinary program, the *fast path
+off* rows) against the forward's -- the arithmetic each derivative must do whatever its form.
+Fast path: {jfx["fast_path"]} (the *fast path off* rows: `JAXFUSION_ONE_KERNEL=0`).
 dynamax gets the plain `f`/`h` and the constant `Qx` (as in `filters.py`); its gradient with
 respect to `Qx` differs from jaxfusion's plain-model gradient by {agree:.1e} (norm-wise,
 relative, first row; the peers filter the first, ill-conditioned samples differently: filters.md).
@@ -296,6 +350,8 @@ relative, first row; the peers filter the first, ill-conditioned samples differe
 | target | met |
 |---|---|
 {check_lines}
+
+**Arithmetic bound of a JVP**: {bound}.
 
 **`optimise_Q`**: {opt["steps"]} Adam steps on SIM1 at N = {opt["N"]:,} (model 1, diagonal Q),
 compilation included: {opt["wall_s"]:.1f} s wall.
@@ -320,6 +376,9 @@ Total benchmark time {time.perf_counter() - t_start:.0f} s; 1-minute load averag
             ("x_forward", "x forward", "{:.1f}"),
             ("x_dynamax", "x faster than dynamax", "{:.0f}"),
             ("compile_s", "compile [s]", "{:.1f}"),
+            ("trace_s", "of which tracing [s]", "{:.1f}"),
+            ("xla_compile_s", "XLA compile [s]", "{:.1f}"),
+            ("flops_x_forward", "flops x forward", "{:.2f}"),
         ],
         machine=machine,
         notes=notes,
