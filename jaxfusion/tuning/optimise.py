@@ -178,6 +178,11 @@ def optimise_Q(
 ) -> OptimiseResult:
     """Estimate ``Q`` by gradient descent through the EKF, starting from ``model.Q``.
 
+    The gradient is plain reverse-mode autodiff of the loss through :func:`~jaxfusion.ekf`
+    (no approximation); on a CPU its forward and backward passes each run as one compiled
+    kernel, at about 4x the cost of one filter pass, and the whole Adam loop is one compiled
+    ``lax.scan`` (figures: ``benchmarks/results/gradients.md``).
+
     Args:
         model: the model; its ``Q`` is the starting value (must be positive definite).
         ys, us: the record.
