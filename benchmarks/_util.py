@@ -80,13 +80,26 @@ def machine_info() -> dict:
     }
 
 
-def compile_timed(fn: Callable, *args) -> tuple[Callable, float]:
-    """``jax.jit(fn)`` traced, lowered and compiled for ``args``; returns it and the seconds."""
+def compile_split(fn: Callable, *args) -> tuple[Callable, dict]:
+    """``jax.jit(fn)`` traced, lowered and compiled for ``args``; returns it and the seconds:
+    ``compile_s`` (all three), of which ``trace_s`` (JAX's Python work, e.g. a derivative's
+    jaxpr) and ``xla_compile_s``."""
     import jax
 
     t0 = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    return compiled, time.perf_counter() - t0
+    traced = jax.jit(fn).trace(*args)
+    t1 = time.perf_counter()
+    lowered = traced.lower()
+    t2 = time.perf_counter()
+    compiled = lowered.compile()
+    t3 = time.perf_counter()
+    return compiled, {"compile_s": t3 - t0, "trace_s": t1 - t0, "xla_compile_s": t3 - t2}
+
+
+def compile_timed(fn: Callable, *args) -> tuple[Callable, float]:
+    """``jax.jit(fn)`` traced, lowered and compiled for ``args``; returns it and the seconds."""
+    compiled, seconds = compile_split(fn, *args)
+    return compiled, seconds["compile_s"]
 
 
 def time_runs(compiled: Callable, *args, repeats: int = 7) -> dict:

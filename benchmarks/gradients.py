@@ -84,22 +84,6 @@ def _setup(data: str, n: int):
     return problems, ys, us
 
 
-def _compiled(fn, arg):
-    """``jax.jit(fn)`` compiled for ``arg``, and the seconds: ``compile_s`` (trace + lower +
-    compile, as ``_util.compile_timed``), of which ``trace_s`` (JAX's Python work: the
-    derivative's jaxpr) and ``xla_compile_s``."""
-    import jax
-
-    t0 = time.perf_counter()
-    traced = jax.jit(fn).trace(arg)
-    t1 = time.perf_counter()
-    lowered = traced.lower()
-    t2 = time.perf_counter()
-    compiled = lowered.compile()
-    t3 = time.perf_counter()
-    return compiled, {"compile_s": t3 - t0, "trace_s": t1 - t0, "xla_compile_s": t3 - t2}
-
-
 def _flops(compiled) -> float | None:
     """XLA's count of floating-point operations of the program (its cost analysis; a loop body
     counted once, so per filter step here).  Read from the ordinary program (fast path off):
@@ -117,6 +101,7 @@ def worker_jaxfusion(data: str) -> dict:
 
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
+    from _util import compile_split
 
     import jaxfusion as jf
     from jaxfusion import _xla
@@ -137,7 +122,7 @@ def worker_jaxfusion(data: str) -> dict:
             "hessian_k": (jax.hessian(of_k), p0["k"]),
         }
         for name, (fn, arg) in cases.items():
-            c, seconds = _compiled(fn, arg)
+            c, seconds = compile_split(fn, arg)
             rows[f"{label}_{name}"] = {
                 **seconds,
                 "flops_per_step": _flops(c),

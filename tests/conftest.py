@@ -83,7 +83,9 @@ def _group(item) -> str:
     module = item.nodeid.split("::")[0]
     if module.endswith("test_notebooks.py"):
         return item.nodeid
-    return "tests/test_cli.py" if module.endswith(_WITH_THE_DEMO) else module
+    if module.endswith(_WITH_THE_DEMO):  # test_cli.py's id, as this run spells the path
+        return module[: module.rindex("test_")] + "test_cli.py"
+    return module
 
 
 def _rank(item) -> tuple[int, int]:
